@@ -1,0 +1,43 @@
+# opi-runner: every target that needs the environment depends on `install`,
+# so `make run` and `make test` work on a fresh clone with no step before them.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+TORCH_VERSION := 2.13.0
+SCALE ?= small
+PYTEST_ARGS ?=
+
+.PHONY: install run test bench ui clean help
+
+help:
+	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
+	@echo "make run       the default job: blocks world, decision tree, collect -> partition -> plan"
+	@echo "make test      the whole test suite"
+	@echo "make bench     environment, classifier and DQN throughput"
+	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade --quiet pip
+	# No torch yet -> the CPU wheel, so that the open `torch` requirement pulls no CUDA build.
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==$(TORCH_VERSION)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+run: install
+	$(PY) run.py
+
+test: install
+	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
+
+bench: install
+	$(PY) bench/bench_envs.py
+
+ui: install
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+
+clean:
+	rm -rf outputs multirun .cache .pytest_cache

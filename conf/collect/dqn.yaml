@@ -1,0 +1,22 @@
+# Fully convolutional DQN on stable-baselines3 (SPEC 2). The paper used Momentum lr 1e-4;
+# SPEC 8 found Adam lr 1e-4 learns ~7x faster without prioritized replay, so adam is the
+# default and `collect.dqn.optimizer=momentum` gives the paper's setting.
+name: dqn
+steps: ${env.collect_steps.${scale.name}}
+last_n: 20000
+dqn:
+  optimizer: adam
+  learning_rate: 1.0e-4
+  momentum: 0.9
+  buffer_size: 10000
+  batch_size: 32
+  gamma: 0.9
+  learning_starts: 60
+  target_update_interval: 100
+  train_freq: 1
+  gradient_steps: 1
+  exploration_initial_eps: 1.0
+  exploration_final_eps: 0.1
+  exploration_steps: 40000
+  n_envs: 1
+  second_stride: 2

@@ -1,0 +1,12 @@
+# Continuous pucks world (SPEC 1.1), task "two_stacks" with 4 pucks. Image = scale.pucks_cells * 28 px.
+name: pucks_two_stacks
+id: opi/PucksTwoStacks-v0
+kwargs:
+  task: two_stacks
+  num_pucks: 4
+  num_cells: ${scale.pucks_cells}
+  cell_size: 28
+  height_noise: 0.0
+collect_steps: {smoke: 300, small: 10000, paper: 800000}
+# The paper's block cap for the pucks world.
+max_blocks: 10

@@ -1,0 +1,14 @@
+# @package _global_
+# The paper's settings (a GPU job): 112x112 images, the DRN's 1500-step schedule, the DQN
+# annealing epsilon over 40 000 steps, collection budgets per task from the env configs.
+scale:
+  name: paper
+  pucks_cells: 4
+plan:
+  episodes: 50
+classifier:
+  drn: {steps: 1500, width: 32, eval_every: 100, batch_size: 64}
+collect:
+  dqn: {exploration_steps: 40000, buffer_size: 10000, second_stride: 2}
+transfer:
+  steps: 400000

@@ -1,0 +1,14 @@
+# @package _global_
+# Seconds per job, for CI: tiny budgets everywhere; numbers mean nothing.
+scale:
+  name: smoke
+  pucks_cells: 2
+plan:
+  episodes: 5
+classifier:
+  drn: {steps: 30, width: 16, eval_every: 10, batch_size: 32}
+collect:
+  last_n: 20000
+  dqn: {exploration_steps: 150, buffer_size: 1000, second_stride: 1, learning_starts: 60}
+transfer:
+  steps: 300

@@ -1,0 +1,9 @@
+# OPI thresholds (paper Section 3.3). ta: block size threshold T_a; tc: confidence threshold
+# T_c; max_blocks: the block cap (10 for pucks, 100 for blocks world: taken from the env).
+ta: 0
+tc: 0.0
+max_blocks: ${env.max_blocks}
+max_iterations: 50
+# "all" counts every transition against T_a (the paper's words); "confident" counts only
+# transitions whose next state is predicted with confidence >= T_c (the reference code).
+ta_counts: all

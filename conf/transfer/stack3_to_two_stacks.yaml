@@ -1,0 +1,11 @@
+# Table 1 pair (SPEC 6): source task pucks_stack3 -> target task pucks_two_stacks.
+# Run it with the source as the job's env:  env=pucks_stack3 transfer=stack3_to_two_stacks
+# method: options (the paper's), baseline (DQN from scratch), share_weights (DQN from the source's weights).
+defaults:
+  - /env@target_env: pucks_two_stacks
+  - _self_
+
+name: stack3_to_two_stacks
+method: options
+source: pucks_stack3
+target: pucks_two_stacks

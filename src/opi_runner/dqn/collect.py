@@ -1,0 +1,361 @@
+"""Initial experience for the pucks world: train the paper's DQN and keep its last transitions.
+
+SPEC 2: a fully convolutional DQN (:mod:`opi_runner.dqn.policy`) explores with epsilon annealed
+1.0 -> 0.1 over 40 000 steps; the OPI dataset is the last 20 000 transitions. Training runs on
+stable-baselines3's DQN; a callback records every env step, so the dataset is exactly the
+experience the agent had (SB3's replay buffer holds only ``buffer_size`` of it).
+
+Differences from the paper's reference, all configurable or documented: uniform replay
+(SB3 has no prioritized replay), and the optimizer is selectable because the paper's Momentum
+setting did not learn within 40 000 steps in our trials while Adam did (SPEC 8).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+
+from opi_runner.dqn.policy import ConvLayers, FCNDQNPolicy, conv_layers_with_output_stride
+from opi_runner.experience import TransitionStore
+
+_OPTIMIZERS = ("momentum", "adam")
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Hyperparameters of the DQN collection; defaults are the paper's (SPEC 2).
+
+    :param total_timesteps: env steps to train for (2-puck stacking: 40 000; 3 pucks,
+        component and stairs: 800 000).
+    :param buffer_size: replay buffer capacity.
+    :param learning_starts: env steps of uniform random actions before the first update.
+    :param batch_size: minibatch size of each update.
+    :param gamma: discount factor.
+    :param target_update_interval: env steps between target network copies.
+    :param learning_rate: optimizer learning rate.
+    :param optimizer: ``"momentum"`` (the paper: SGD with ``momentum``) or ``"adam"``
+        (SPEC 8: reaches 80% success on 2-puck stacking after ~1 200 steps at 112x112).
+    :param momentum: momentum of the ``"momentum"`` optimizer.
+    :param train_freq: env steps (vectorised steps when ``n_envs > 1``) between updates.
+    :param gradient_steps: gradient steps per update.
+    :param exploration_initial_eps: epsilon at the start.
+    :param exploration_final_eps: epsilon after ``exploration_steps``.
+    :param exploration_steps: env steps over which epsilon is annealed linearly (independent
+        of ``total_timesteps``: the rate per step stays the same when the budget changes).
+    :param max_grad_norm: gradient norm clipping (SB3's default; the paper does not say).
+    :param output_stride: image pixels per Q-map cell, see
+        :func:`~opi_runner.dqn.policy.conv_layers_with_output_stride`: 8 is the paper's
+        network; 4 is the finer one a 56x56 image needs (SPEC 8).
+    :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
+        vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
+        per transition, and one epsilon draw decides for all envs of a step; the target
+        interval, ``learning_starts`` and the epsilon schedule stay in transitions.
+    """
+
+    total_timesteps: int = 40_000
+    buffer_size: int = 10_000
+    learning_starts: int = 60
+    batch_size: int = 32
+    gamma: float = 0.9
+    target_update_interval: int = 100
+    learning_rate: float = 1e-4
+    optimizer: str = "momentum"
+    momentum: float = 0.9
+    train_freq: int = 1
+    gradient_steps: int = 1
+    exploration_initial_eps: float = 1.0
+    exploration_final_eps: float = 0.1
+    exploration_steps: int = 40_000
+    max_grad_norm: float = 10.0
+    output_stride: int = 8
+    n_envs: int = 1
+
+    def __post_init__(self) -> None:
+        positive = {
+            "total_timesteps": self.total_timesteps,
+            "buffer_size": self.buffer_size,
+            "batch_size": self.batch_size,
+            "target_update_interval": self.target_update_interval,
+            "train_freq": self.train_freq,
+            "gradient_steps": self.gradient_steps,
+            "exploration_steps": self.exploration_steps,
+            "n_envs": self.n_envs,
+        }
+        for name, value in positive.items():
+            if int(value) != value or value < 1:
+                raise ValueError(f"DQNConfig.{name} must be an integer >= 1, got {value!r}")
+        if int(self.learning_starts) != self.learning_starts or self.learning_starts < 0:
+            raise ValueError(f"DQNConfig.learning_starts must be an integer >= 0, got {self.learning_starts!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"DQNConfig.gamma must be in [0, 1], got {self.gamma!r}")
+        if not self.learning_rate > 0.0:
+            raise ValueError(f"DQNConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+        if self.optimizer not in _OPTIMIZERS:
+            raise ValueError(f"DQNConfig.optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
+        if not 0.0 <= self.momentum < 1.0:
+            raise ValueError(f"DQNConfig.momentum must be in [0, 1), got {self.momentum!r}")
+        for name in ("exploration_initial_eps", "exploration_final_eps"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"DQNConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not self.max_grad_norm > 0.0:
+            raise ValueError(f"DQNConfig.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
+        conv_layers_with_output_stride(self.output_stride)  # raises ValueError naming the range
+
+    @property
+    def conv_layers(self) -> ConvLayers:
+        """The Q-network's (filters, kernel, stride) layers for ``output_stride``."""
+        return conv_layers_with_output_stride(self.output_stride)
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """``policy_kwargs`` for ``DQN(FCNDQNPolicy, ...)``: network layers and optimizer."""
+        if self.optimizer == "momentum":
+            optimizer_class, optimizer_kwargs = th.optim.SGD, {"momentum": self.momentum}
+        else:
+            optimizer_class, optimizer_kwargs = th.optim.Adam, {}
+        return {"conv_layers": self.conv_layers, "optimizer_class": optimizer_class, "optimizer_kwargs": optimizer_kwargs}
+
+
+def make_dqn(env: Any, config: DQNConfig, seed: int | None = None, device: str = "auto") -> DQN:
+    """An SB3 ``DQN`` with :class:`~opi_runner.dqn.policy.FCNDQNPolicy` set up from ``config``.
+
+    :param env: a pucks-world env or SB3 ``VecEnv`` (Dict image + hand observation).
+    :param config: hyperparameters.
+    :param seed: seeds python, numpy, torch, the env and the action space (SB3 ``seed``).
+    :param device: torch device, ``"auto"`` picks CUDA when available.
+    """
+    return DQN(
+        FCNDQNPolicy,
+        env,
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        tau=1.0,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=config.gradient_steps,
+        target_update_interval=config.target_update_interval,
+        # SB3 anneals over a fraction of learn()'s budget; above 1 it simply stops part-way.
+        exploration_fraction=config.exploration_steps / config.total_timesteps,
+        exploration_initial_eps=config.exploration_initial_eps,
+        exploration_final_eps=config.exploration_final_eps,
+        max_grad_norm=config.max_grad_norm,
+        policy_kwargs=config.policy_kwargs(),
+        seed=seed,
+        device=device,
+        verbose=0,
+    )
+
+
+class _StepFlags(gym.Wrapper):
+    """Copies the step's own ``terminated``/``truncated`` into ``info``.
+
+    SB3's VecEnv folds them into ``done`` and ``info["TimeLimit.truncated"]``, which is False
+    when both are set; the dataset keeps the env's flags as they were.
+    """
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["opi_terminated"], info["opi_truncated"] = bool(terminated), bool(truncated)
+        return obs, reward, terminated, truncated, info
+
+
+class _Recorder(BaseCallback):
+    """Records the last ``capacity`` transitions of every env step, plus training metrics.
+
+    Transitions are kept in a ring of observations; a next observation is the following
+    observation of the same env, or the terminal observation SB3 puts in ``info`` when the
+    episode ended there (the VecEnv has already reset). So the ring stores each image once.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__()
+        self.capacity = capacity
+        self.count = 0
+        self.ring: dict[str, np.ndarray] | None = None
+        self.terminal: dict[int, dict[str, np.ndarray]] = {}
+        self.episode_end_step: list[int] = []
+        self.episode_reward: list[float] = []
+        self.episode_length: list[int] = []
+        self.episode_success: list[bool] = []
+        self.loss_step: list[int] = []
+        self.loss: list[float] = []
+        self.epsilon: list[float] = []
+        self._updates_seen = 0
+
+    def _init_callback(self) -> None:
+        n = self.training_env.num_envs
+        self.n_envs = n
+        self.is_start = np.ones(n, dtype=bool)
+        self.current = {k: np.array(v, copy=True) for k, v in self.model._last_obs.items()}
+        shapes = {k: (v.shape[1:], v.dtype) for k, v in self.current.items()}
+        cap = self.capacity
+        self.ring = {f"obs.{k}": np.zeros((cap, *shape), dtype=dtype) for k, (shape, dtype) in shapes.items()}
+        self.ring.update(
+            actions=np.zeros(cap, np.int64),
+            rewards=np.zeros(cap, np.float32),
+            terminated=np.zeros(cap, bool),
+            truncated=np.zeros(cap, bool),
+            done=np.zeros(cap, bool),
+            is_start=np.zeros(cap, bool),
+            labels=np.full(cap, -1, np.int64),
+        )
+        self.any_label = False
+
+    def _on_rollout_start(self) -> None:
+        self._read_loss()
+
+    def _on_training_end(self) -> None:
+        self._read_loss()
+
+    def _read_loss(self) -> None:
+        # DQN.train() logs the mean loss of its gradient steps; it runs between rollouts.
+        if self.model._n_updates > self._updates_seen:
+            self._updates_seen = self.model._n_updates
+            self.loss_step.append(self.model.num_timesteps)
+            self.loss.append(float(self.model.logger.name_to_value["train/loss"]))
+
+    def _on_step(self) -> bool:
+        assert self.ring is not None
+        new_obs, infos = self.locals["new_obs"], self.locals["infos"]
+        actions, rewards, dones = self.locals["actions"], self.locals["rewards"], self.locals["dones"]
+        # exploration_rate is updated after this callback: it is the epsilon of this step.
+        self.epsilon.append(float(self.model.exploration_rate))
+        for i in range(self.n_envs):
+            slot = self.count % self.capacity
+            self.terminal.pop(self.count - self.capacity, None)
+            for key, value in self.current.items():
+                self.ring[f"obs.{key}"][slot] = value[i]
+            info = infos[i]
+            label = info.get("action_label")
+            self.any_label |= label is not None
+            self.ring["actions"][slot] = int(np.asarray(actions).reshape(-1)[i])
+            self.ring["rewards"][slot] = float(rewards[i])
+            self.ring["terminated"][slot] = info.get("opi_terminated", bool(dones[i]) and not info.get("TimeLimit.truncated", False))
+            self.ring["truncated"][slot] = info.get("opi_truncated", info.get("TimeLimit.truncated", False))
+            self.ring["done"][slot] = bool(dones[i])
+            self.ring["is_start"][slot] = self.is_start[i]
+            self.ring["labels"][slot] = -1 if label is None else int(label)
+            if dones[i]:
+                final = info["terminal_observation"]
+                self.terminal[self.count] = {key: np.array(final[key], copy=True) for key in self.current}
+                episode = info.get("episode", {})
+                self.episode_end_step.append(self.num_timesteps - self.n_envs + i + 1)
+                self.episode_reward.append(float(episode.get("r", np.nan)))
+                self.episode_length.append(int(episode.get("l", -1)))
+                self.episode_success.append(bool(self.ring["terminated"][slot]))
+            self.is_start[i] = bool(dones[i])
+            self.count += 1
+        self.current = {k: np.array(v, copy=True) for k, v in new_obs.items()}
+        return True
+
+    def store(self) -> TransitionStore:
+        """The recorded transitions, oldest first (env-interleaved when ``n_envs > 1``)."""
+        assert self.ring is not None
+        kept = min(self.count, self.capacity)
+        if kept == 0:
+            raise ValueError("collect_with_dqn: no transitions were recorded")
+        g = np.arange(self.count - kept, self.count)
+        slots = g % self.capacity
+        keys = list(self.current)
+        obs = {k: self.ring[f"obs.{k}"][slots] for k in keys}
+        nxt = {k: np.empty_like(v) for k, v in obs.items()}
+        done = self.ring["done"][slots]
+        within = ~done & (g + self.n_envs < self.count)
+        tail = ~done & ~within
+        for k in keys:
+            nxt[k][within] = self.ring[f"obs.{k}"][(g[within] + self.n_envs) % self.capacity]
+            # Transitions of the last vectorised step lead to the envs' current observations.
+            nxt[k][tail] = self.current[k][g[tail] % self.n_envs]
+            for row in np.nonzero(done)[0]:
+                nxt[k][row] = self.terminal[int(g[row])][k]
+        return TransitionStore(
+            observations=obs,
+            actions=self.ring["actions"][slots],
+            rewards=self.ring["rewards"][slots],
+            next_observations=nxt,
+            terminated=self.ring["terminated"][slots],
+            truncated=self.ring["truncated"][slots],
+            is_start=self.ring["is_start"][slots],
+            labels=self.ring["labels"][slots] if self.any_label else None,
+        )
+
+
+def collect_with_dqn(
+    env_id: str,
+    env_kwargs: dict[str, Any] | None,
+    config: DQNConfig,
+    seed: int,
+    last_n: int = 20_000,
+    device: str = "auto",
+    progress: bool = False,
+    callback: BaseCallback | None = None,
+) -> tuple[TransitionStore, DQN, dict[str, Any]]:
+    """Train the paper's DQN for ``config.total_timesteps`` and return its last transitions.
+
+    Every env step is recorded as it happens (observation, action, reward, next observation
+    with SB3's auto-reset undone, terminated, truncated, is_start, ``info["action_label"]``);
+    the last ``last_n`` form the OPI dataset. Same seed, same result on CPU. The global torch
+    thread setting is left to the caller.
+
+    :param env_id: Gymnasium id of a pucks-world env (``opi/PucksStack2-v0``, ...).
+    :param env_kwargs: keyword arguments for ``gymnasium.make``.
+    :param config: DQN hyperparameters.
+    :param seed: seeds SB3 (python, numpy, torch), the envs (``seed + i`` for env ``i``) and
+        the action spaces.
+    :param last_n: transitions to keep (>= 1); fewer when training made fewer.
+    :param device: torch device for the networks.
+    :param progress: show SB3's progress bar.
+    :param callback: an extra SB3 callback, called after the recorder at every step.
+    :return: ``(store, model, metrics)``. ``metrics`` holds numpy arrays:
+        ``episode_end_step`` (env steps done when each episode ended), ``episode_reward``,
+        ``episode_length``, ``episode_success`` (terminated at the goal); ``loss_step`` and
+        ``loss`` (mean Huber loss of each update); ``epsilon`` (of each vectorised step);
+        and the scalars ``num_timesteps``, ``wall_seconds``, ``steps_per_second``.
+    :raises ValueError: ``last_n < 1``, or spaces the policy cannot handle.
+    """
+    if int(last_n) != last_n or last_n < 1:
+        raise ValueError(f"collect_with_dqn: last_n must be an integer >= 1, got {last_n!r}")
+    env_kwargs = dict(env_kwargs or {})
+    vec_env = make_vec_env(env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs, wrapper_class=_StepFlags)
+    model = make_dqn(vec_env, config, seed=seed, device=device)
+    steps = -(-config.total_timesteps // config.n_envs) * config.n_envs
+    recorder = _Recorder(capacity=min(int(last_n), steps))
+    callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
+    start = time.perf_counter()
+    model.learn(total_timesteps=config.total_timesteps, callback=CallbackList(callbacks), log_interval=None, progress_bar=progress)  # type: ignore[arg-type]
+    wall = time.perf_counter() - start
+
+    store = recorder.store()
+    spec = vec_env.envs[0].unwrapped.spec  # type: ignore[attr-defined]
+    store.env_id = env_id
+    store.env_kwargs = json.loads(json.dumps(dict(spec.kwargs) if spec is not None else env_kwargs, default=str))
+    store.metadata = {
+        "collector": "dqn",
+        "seed": seed,
+        "last_n": int(last_n),
+        "config": json.loads(json.dumps(asdict(config), default=str)),
+    }
+    metrics: dict[str, Any] = {
+        "episode_end_step": np.asarray(recorder.episode_end_step, dtype=np.int64),
+        "episode_reward": np.asarray(recorder.episode_reward, dtype=np.float64),
+        "episode_length": np.asarray(recorder.episode_length, dtype=np.int64),
+        "episode_success": np.asarray(recorder.episode_success, dtype=bool),
+        "loss_step": np.asarray(recorder.loss_step, dtype=np.int64),
+        "loss": np.asarray(recorder.loss, dtype=np.float64),
+        "epsilon": np.asarray(recorder.epsilon, dtype=np.float64),
+        "num_timesteps": int(model.num_timesteps),
+        "wall_seconds": wall,
+        "steps_per_second": model.num_timesteps / max(wall, 1e-9),
+    }
+    return store, model, metrics

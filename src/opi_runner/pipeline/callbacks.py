@@ -1,0 +1,54 @@
+"""Hydra callback: one MLflow parent run per multirun, created before any job starts."""
+
+from __future__ import annotations
+
+import atexit
+import logging
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+from opi_runner.pipeline import tracking
+from opi_runner.pipeline.paths import project_root
+
+log = logging.getLogger(__name__)
+
+
+class MlflowSweepCallback(Callback):
+    """Creates the store, the experiment and the parent run in the launching process.
+
+    The parent's id goes into a file in the sweep directory, where every job (a local
+    process, a joblib worker, a SLURM task on a shared filesystem) finds it.
+    """
+
+    def __init__(self) -> None:
+        self.parent_run_id: str | None = None
+        self.uri: str | None = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        if not config.tracking.enabled:
+            return
+        self.uri = str(config.tracking.uri)
+        experiment_id = tracking.setup_experiment(
+            self.uri, str(config.tracking.artifact_root), str(config.tracking.experiment)
+        )
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        overrides = " ".join(config.hydra.overrides.task)
+        tags = {"opi.kind": "sweep", "opi.overrides": overrides, **tracking.git_state(project_root())}
+        self.parent_run_id = tracking.create_parent_run(self.uri, experiment_id, f"sweep {overrides}".strip(), tags)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        (sweep_dir / tracking.PARENT_RUN_FILE).write_text(self.parent_run_id)
+        # Hydra skips on_multirun_end when a job raised; end the parent at exit then.
+        atexit.register(self._finish)
+        log.info("MLflow parent run %s (experiment %s) at %s", self.parent_run_id, config.tracking.experiment, self.uri)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        self._finish()
+
+    def _finish(self) -> None:
+        if self.parent_run_id and self.uri:
+            status = tracking.finish_parent_run(self.uri, self.parent_run_id)
+            log.info("MLflow parent run %s ended %s", self.parent_run_id, status)
+            self.parent_run_id = None

@@ -1,0 +1,229 @@
+"""The job's pipeline: preflight checks, then the selected stages, each through the cache."""
+
+from __future__ import annotations
+
+import json
+import logging
+import pickle
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.pipeline.stages import (
+    StageResult,
+    _config_dict,
+    check_env,
+    collect_series,
+    collect_stage,
+    exact_model_for,
+    load_partition,
+    make_env,
+    partition_stage,
+    show_progress,
+)
+from opi_runner.pipeline.tracking import Tracker
+from opi_runner.spaces_util import obs_stack
+
+log = logging.getLogger("opi_runner")
+
+
+def preflight(cfg: RunConfig) -> None:
+    """Every check that needs no compute: envs build, choices fit together."""
+    check_env(cfg.env)
+    if cfg.transfer.method != "none":
+        if cfg.transfer.source != cfg.env.name:
+            raise ConfigError(
+                f"transfer={cfg.transfer.name} transfers from {cfg.transfer.source}, but env={cfg.env.name}; "
+                f"run it with env={cfg.transfer.source}"
+            )
+        raise ConfigError(
+            f"transfer.method={cfg.transfer.method!r}: the transfer stage (options, baseline, share_weights) "
+            "is not in this version yet; use transfer=none"
+        )
+    pucks = cfg.env.id.startswith("opi/Pucks")
+    if cfg.classifier.name == "drn" and not pucks:
+        raise ConfigError(f"classifier=drn needs the pucks world's image observations; env={cfg.env.name} has none")
+    if cfg.collect.name == "dqn" and not pucks:
+        raise ConfigError(f"collect=dqn is the pucks world's fully convolutional DQN; env={cfg.env.name} is not a pucks env")
+    if cfg.collect.name == "mixed":
+        env = make_env(cfg.env)
+        has_mask = hasattr(env.unwrapped, "successful_action_mask")
+        env.close()
+        if not has_mask:
+            raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")
+
+
+def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: Any) -> dict[str, float]:
+    """Blocks found, and agreement with the exact minimal partition or the ground truth."""
+    from opi_runner.experience import TransitionStore
+    from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
+
+    metrics = {
+        "partition/num_blocks": float(result.num_blocks),
+        "partition/num_state_blocks": float(result.num_state_blocks),
+        "partition/iterations": float(len(result.trace)),
+        "partition/converged": float(result.converged),
+    }
+    last = result.trace[-1] if result.trace else {}
+    for name, value in last.items():
+        if name not in ("iteration", "num_blocks", "num_state_blocks") and isinstance(value, (int, float)):
+            metrics[f"partition/{name}"] = float(value)
+    store = TransitionStore.load(collected.path / "dataset.npz")
+    model = exact_model_for(cfg.env, env)
+    reference = None
+    if model is not None:
+        exact = minimal_partition(model)
+        metrics["partition/minimal_blocks"] = float(exact.num_blocks)
+        metrics["partition/minimal_state_blocks"] = float(exact.num_state_blocks)
+        reference = store_pair_labels(store, model, exact)
+    elif store.labels is not None and np.all(store.labels >= 0):
+        reference = store.labels
+    if reference is not None:
+        scores = score_partition(result.block_labels, reference)
+        metrics["partition/ari"] = scores["ari"]
+        metrics["partition/nmi"] = scores["nmi"]
+        metrics["partition/purity"] = scores["purity"]
+        metrics["partition/reference_blocks_visited"] = float(scores["reference_blocks"])
+    return metrics
+
+
+class StartRecorder(gym.Wrapper):
+    """Remembers the first observation of every episode (to score against exact optima)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.starts: list[Any] = []
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self.starts.append(obs)
+        return obs, info
+
+
+def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> StageResult:
+    """Quotient MDP, value iteration, and evaluation episodes in the real env."""
+    spec = {"plan": _config_dict(cfg.plan), "tc": cfg.thresholds.tc, "seed": cfg.seed}
+    key = stage_key("plan", spec, {"partition": partitioned.key})
+
+    def compute(out: Path) -> None:
+        from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+
+        result = load_partition(partitioned)
+        quotient = QuotientMDP.from_partition(result)
+        q_values = quotient.value_iteration(gamma=cfg.plan.gamma)
+        env = StartRecorder(make_env(cfg.env))
+        policy = QuotientPolicy(
+            quotient, result.classifier, tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), q_values=q_values
+        )
+        evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=show_progress())
+        metrics = {
+            "plan/mean_episode_reward": float(evaluation.mean_reward),
+            "plan/success_rate": float(evaluation.success_rate),
+            "plan/mean_episode_length": float(np.mean(evaluation.episode_lengths)),
+            "plan/abstract_states": float(quotient.num_states),
+            "plan/abstract_actions": float(quotient.num_abstract_actions),
+        }
+        model = exact_model_for(cfg.env, env)
+        if model is not None:
+            # The best return from the very start states the evaluation episodes had.
+            starts = model.state_indices(obs_stack(env.starts[: cfg.plan.episodes]))
+            metrics["plan/optimal_episode_reward"] = float(model.optimal_values()[starts].mean())
+        env.close()
+        (out / "metrics.json").write_text(json.dumps(metrics))
+        (out / "episodes.json").write_text(
+            json.dumps({"reward": list(map(float, evaluation.episode_rewards)), "length": list(map(int, evaluation.episode_lengths))})
+        )
+        with open(out / "quotient.pkl", "wb") as fh:
+            pickle.dump(quotient, fh)
+
+    path, cached = cache.get_or_compute(key, compute)
+    metrics = json.loads((path / "metrics.json").read_text())
+    return StageResult(key, path, cached, metrics)
+
+
+def _pictures(cfg: RunConfig, collected: StageResult, partitioned: StageResult, planned: StageResult | None,
+              tracker: Tracker, out_dir: Path) -> None:
+    """Learning curve, quotient graph and (pucks) the predicted blocks over a state."""
+    from opi_runner import viz
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    series = collect_series(collected)
+    if series.get("step"):
+        path = out_dir / "collect_learning_curve.png"
+        viz.plot_learning_curve(series["step"], series["episode_reward"], path)
+        tracker.log_artifact(path, "pictures")
+    if planned is not None:
+        with open(planned.path / "quotient.pkl", "rb") as fh:
+            quotient = pickle.load(fh)
+        path = out_dir / "quotient_mdp.png"
+        viz.plot_quotient_graph(quotient, path)
+        tracker.log_artifact(path, "pictures")
+    if cfg.env.id.startswith("opi/Pucks"):
+        from opi_runner.experience import TransitionStore
+
+        store = TransitionStore.load(collected.path / "dataset.npz")
+        result = load_partition(partitioned)
+        for hand in (0, 1):
+            rows = np.flatnonzero(store.observations["hand"] == hand)
+            if not len(rows):
+                continue
+            i = int(rows[0])
+            state = {k: v[i : i + 1] for k, v in store.observations.items()}
+            blocks, confidence = result.classifier.predict_all_actions(state)
+            size = state["image"].shape[-1]
+            path = out_dir / f"partition_hand{hand}.png"
+            viz.plot_pucks_partition(
+                state["image"][0, 0], hand, blocks[0].reshape(size, size), confidence[0].reshape(size, size), path=path
+            )
+            tracker.log_artifact(path, "pictures")
+
+
+def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> dict[str, float]:
+    """Run the configured stages; return the summary metrics (also logged to the tracker)."""
+    cache = StageCache(cfg.cache_dir)
+    out_dir = Path(output_dir) if output_dir else Path(cfg.cache_dir).parent / "last_run"
+    summary: dict[str, float] = {}
+    stages = set(cfg.stages)
+    cache_tags: dict[str, str] = {}
+
+    collected = collect_stage(cfg, cache, allowed="collect" in stages)
+    cache_tags["opi.cache.collect"] = collected.key
+    summary.update(collected.metrics)
+    if "collect" in stages:
+        series = collect_series(collected)
+        for name in ("episode_reward", "episode_length"):
+            if series.get(name):
+                tracker.log_series(f"collect/{name}", series["step"], series[name])
+        for name in ("loss", "epsilon"):
+            if series.get(name) and series.get(f"{name}_step"):
+                tracker.log_series(f"collect/{name}", series[f"{name}_step"], series[name])
+
+    partitioned = planned = None
+    if stages & {"partition", "plan", "transfer"}:
+        partitioned = partition_stage(cfg, cache, collected, allowed="partition" in stages)
+        cache_tags["opi.cache.partition"] = partitioned.key
+        env = make_env(cfg.env)
+        result = load_partition(partitioned)
+        summary.update(partition_metrics(cfg, collected, result, env))
+        env.close()
+        for row in result.trace:
+            step = int(row.get("iteration", 0))
+            tracker.log_metrics(
+                {f"opi/{k}": float(v) for k, v in row.items() if k != "iteration" and isinstance(v, (int, float))}, step
+            )
+    if stages & {"plan", "transfer"}:
+        planned = plan_stage(cfg, cache, partitioned)
+        cache_tags["opi.cache.plan"] = planned.key
+        summary.update(planned.metrics)
+    if "transfer" in stages and cfg.transfer.method != "none":
+        raise ConfigError("the transfer stage is not in this version yet; use transfer=none")  # preflight catches it
+
+    tracker.set_tags(cache_tags)
+    tracker.log_metrics(summary)
+    if cfg.pictures and partitioned is not None:
+        _pictures(cfg, collected, partitioned, planned, tracker, out_dir)
+    return summary

@@ -1,0 +1,207 @@
+"""Structured configs: the typed schema every composed config is validated against.
+
+Types are checked by OmegaConf while Hydra composes (``thresholds.ta=abc`` fails there, naming
+the key); ranges are checked by :func:`validate`, which runs before any compute and raises
+:class:`ConfigError` naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+SCALES = ("smoke", "small", "paper")
+STAGES = ("collect", "partition", "plan", "transfer")
+COLLECTORS = ("random", "mixed", "dqn")
+CLASSIFIERS = ("decision_tree", "knn", "drn")
+TRANSFER_METHODS = ("none", "options", "baseline", "share_weights")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A config value out of range; the message names the key and what is allowed."""
+
+
+@dataclass
+class EnvConfig:
+    name: str = MISSING
+    # A Gymnasium id; the opi/ ids are the paper's envs, anything else needs a Discrete action space.
+    id: str = MISSING
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    # Blocks world task (SPEC 1.3); None for the other envs.
+    goal_position: Optional[int] = None
+    goal_height: Optional[int] = None
+    # Environment steps collected for OPI at each scale.
+    collect_steps: dict[str, int] = field(default_factory=lambda: {"smoke": 300, "small": 3000, "paper": 3000})
+    max_blocks: int = 10
+
+
+@dataclass
+class DQNSettings:
+    optimizer: str = "adam"
+    learning_rate: float = 1e-4
+    momentum: float = 0.9
+    buffer_size: int = 10_000
+    batch_size: int = 32
+    gamma: float = 0.9
+    learning_starts: int = 60
+    target_update_interval: int = 100
+    train_freq: int = 1
+    gradient_steps: int = 1
+    exploration_initial_eps: float = 1.0
+    exploration_final_eps: float = 0.1
+    exploration_steps: int = 40_000
+    n_envs: int = 1
+    # Stride of the second conv: 2 is the paper's net (1/8 maps); 1 keeps 1/4 maps for small images.
+    second_stride: int = 2
+
+
+@dataclass
+class CollectConfig:
+    name: str = "random"
+    steps: int = 3000
+    # The OPI dataset is the last `last_n` transitions (SPEC 2: the last 20 000 of the DQN buffer).
+    last_n: int = 20_000
+    # `mixed`: probability of a uniformly random state-changing action instead of any action.
+    succeed_prob: float = 0.5
+    dqn: DQNSettings = field(default_factory=DQNSettings)
+
+
+@dataclass
+class DRNSettings:
+    steps: int = 1500
+    batch_size: int = 64
+    learning_rate: float = 0.1
+    weight_decay: float = 1e-4
+    width: int = 32
+    eval_every: int = 100
+
+
+@dataclass
+class ClassifierConfig:
+    name: str = "decision_tree"
+    drn: DRNSettings = field(default_factory=DRNSettings)
+
+
+@dataclass
+class ThresholdsConfig:
+    # T_a: a split is kept only when both new blocks hold more than `ta` transitions.
+    ta: int = 0
+    # T_c: predictions less confident than `tc` are left out of a state's key.
+    tc: float = 0.0
+    max_blocks: int = 10
+    max_iterations: int = 50
+    ta_counts: str = "all"
+
+
+@dataclass
+class PlanConfig:
+    episodes: int = 50
+    gamma: float = 0.99
+
+
+@dataclass
+class TransferConfig:
+    name: str = "none"
+    method: str = "none"
+    source: Optional[str] = None
+    target: Optional[str] = None
+    # The target task's env config, composed from conf/env by the pair's defaults list.
+    target_env: Optional[EnvConfig] = None
+    steps: int = 10_000
+
+
+@dataclass
+class ScaleConfig:
+    name: str = "small"
+    # Pucks world image = pucks_cells * 28 pixels (SPEC 8: 112 at paper scale).
+    pucks_cells: int = 2
+
+
+@dataclass
+class TrackingConfig:
+    enabled: bool = True
+    uri: str = MISSING
+    experiment: str = "opi-runner"
+    artifact_root: str = MISSING
+
+
+@dataclass
+class RunConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    thresholds: ThresholdsConfig = field(default_factory=ThresholdsConfig)
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    transfer: TransferConfig = field(default_factory=TransferConfig)
+    scale: ScaleConfig = field(default_factory=ScaleConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    stages: list[str] = field(default_factory=lambda: list(STAGES))
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 1
+    cache_dir: str = MISSING
+    # Pictures and learning curves (off in tests that only count runs).
+    pictures: bool = True
+    # In a multirun, skip a job whose identical config already FINISHED in the same experiment.
+    resume: bool = True
+
+
+def register_configs() -> None:
+    """Register the schema so ``conf/config.yaml`` can extend it."""
+    store = ConfigStore.instance()
+    store.store(name="run_schema", node=RunConfig)
+
+
+def _one_of(key: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key}={value!r} is not allowed; choose one of {', '.join(allowed)}")
+
+
+def _at_least(key: str, value: float, low: float) -> None:
+    if value < low:
+        raise ConfigError(f"{key}={value} is out of range; it must be >= {low}")
+
+
+def _within(key: str, value: float, low: float, high: float) -> None:
+    if not low <= value <= high:
+        raise ConfigError(f"{key}={value} is out of range; it must be in [{low}, {high}]")
+
+
+def validate(cfg: RunConfig) -> None:
+    """Check every range the schema's types cannot express. Raises ConfigError naming the key."""
+    t = cfg.thresholds
+    _within("thresholds.tc", t.tc, 0.0, 1.0)
+    _at_least("thresholds.ta", t.ta, 0)
+    _at_least("thresholds.max_blocks", t.max_blocks, 2)
+    _at_least("thresholds.max_iterations", t.max_iterations, 1)
+    _one_of("thresholds.ta_counts", t.ta_counts, ("all", "confident"))
+    _one_of("scale.name", cfg.scale.name, SCALES)
+    _at_least("scale.pucks_cells", cfg.scale.pucks_cells, 1)
+    for stage in cfg.stages:
+        _one_of("stages[]", stage, STAGES)
+    _one_of("collect.name", cfg.collect.name, COLLECTORS)
+    _at_least("collect.steps", cfg.collect.steps, 1)
+    _at_least("collect.last_n", cfg.collect.last_n, 1)
+    _within("collect.succeed_prob", cfg.collect.succeed_prob, 0.0, 1.0)
+    d = cfg.collect.dqn
+    _one_of("collect.dqn.optimizer", d.optimizer, ("adam", "momentum"))
+    _at_least("collect.dqn.n_envs", d.n_envs, 1)
+    _one_of("collect.dqn.second_stride", str(d.second_stride), ("1", "2"))
+    _within("collect.dqn.gamma", d.gamma, 0.0, 1.0)
+    _one_of("classifier.name", cfg.classifier.name, CLASSIFIERS)
+    _at_least("classifier.drn.steps", cfg.classifier.drn.steps, 1)
+    _at_least("plan.episodes", cfg.plan.episodes, 1)
+    _within("plan.gamma", cfg.plan.gamma, 0.0, 1.0)
+    _one_of("transfer.method", cfg.transfer.method, TRANSFER_METHODS)
+    _one_of("device", cfg.device, DEVICES)
+    _at_least("threads", cfg.threads, 1)
+    if cfg.env.goal_height is not None:
+        num_blocks = int(cfg.env.kwargs.get("num_blocks", 3))
+        _within("env.goal_height", cfg.env.goal_height, 0, num_blocks - 1)
+    if cfg.env.goal_position is not None:
+        num_positions = int(cfg.env.kwargs.get("num_positions", 4))
+        _within("env.goal_position", cfg.env.goal_position, 0, num_positions - 1)

@@ -1,0 +1,287 @@
+"""The stages collect -> partition -> plan -> transfer, composed from the library.
+
+Each stage reads its inputs from the stage cache, writes its output into a fresh cache
+directory and returns the metrics it wants logged. Nothing here knows Hydra; MLflow is reached
+only through :class:`opi_runner.pipeline.tracking.Tracker`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pickle
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.schema import ConfigError, EnvConfig, RunConfig
+from opi_runner.pipeline.tracking import Tracker
+
+log = logging.getLogger(__name__)
+
+
+def show_progress() -> bool:
+    """Progress bars only on a terminal (quiet in CI logs and sweeps' log files)."""
+    return sys.stdout.isatty()
+
+
+# ----------------------------------------------------------------------------- environments
+def make_env(env_cfg: EnvConfig, **extra: Any):
+    """``gymnasium.make`` of the configured env (the opi/ ids are registered on import)."""
+    import gymnasium as gym
+
+    import opi_runner  # noqa: F401  (registers opi/ ids)
+
+    return gym.make(env_cfg.id, **{**dict(env_cfg.kwargs), **extra})
+
+
+def _key_for_env_error(env_cfg: EnvConfig, message: str) -> str:
+    """The config key an env's ValueError is about (the env names the parameter)."""
+    for name in ("goal_position", "goal_height"):
+        if getattr(env_cfg, name) is not None and re.search(rf"\b{name}\b", message):
+            return f"env.{name}"
+    for name in env_cfg.kwargs:
+        if re.search(rf"\b{re.escape(str(name))}\b", message):
+            return f"env.kwargs.{name}"
+    return "env"
+
+
+def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
+    """Build the env once before any compute: unknown ids, bad kwargs and non-Discrete action
+    spaces become :class:`ConfigError` naming the key."""
+    import gymnasium as gym
+
+    import opi_runner  # noqa: F401
+
+    if env_cfg.id not in gym.registry:
+        ours = ", ".join(sorted(i for i in gym.registry if i.startswith("opi/")))
+        raise ConfigError(
+            f"{key}.id={env_cfg.id!r} is not a registered Gymnasium id; use one of {ours}, "
+            "or any registered id with a Discrete action space (e.g. FrozenLake-v1)"
+        )
+    try:
+        env = make_env(env_cfg)
+    except ValueError as exc:
+        raise ConfigError(f"{_key_for_env_error(env_cfg, str(exc)).replace('env', key, 1)}: {exc}") from None
+    except TypeError as exc:
+        raise ConfigError(f"{key}.kwargs: {exc}") from None
+    try:
+        if not isinstance(env.action_space, gym.spaces.Discrete):
+            raise ConfigError(
+                f"{key}.id={env_cfg.id!r} has action space {env.action_space}; "
+                "OPI needs a Discrete action space"
+            )
+    finally:
+        env.close()
+
+
+def exact_model_for(env_cfg: EnvConfig, env: Any):
+    """The env's enumerated deterministic model, or None where there is none."""
+    from opi_runner.envs.exact_model import from_toy_text
+
+    base = env.unwrapped
+    kwargs = dict(env_cfg.kwargs)
+    if env_cfg.id == "opi/BlocksWorld-v0":
+        from opi_runner.envs.blocks_world import blocks_world_exact_model
+
+        if kwargs.get("failure_probability", 0.0) > 0:
+            return None
+        return blocks_world_exact_model(
+            base.goal_position,
+            base.goal_height,
+            base.num_blocks,
+            base.num_positions,
+            num_distractor_colors=int(kwargs.get("num_distractor_colors", 0)),
+        )
+    if env_cfg.id == "opi/GridPucks-v0":
+        from opi_runner.envs.grid_pucks import grid_pucks_exact_model
+
+        return grid_pucks_exact_model(base.num_cells, base.num_pucks)
+    if hasattr(base, "P"):
+        try:
+            return from_toy_text(env)
+        except ValueError:
+            return None
+    return None
+
+
+# ----------------------------------------------------------------------------- stage outputs
+@dataclass
+class StageResult:
+    """What a stage hands on: its cache key and directory, and its metrics and series."""
+
+    key: str
+    path: Path
+    cached: bool
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+def require_cached(stage: str, cache: StageCache, key: str, allowed: bool) -> None:
+    """A stage left out of ``stages`` may only be read from the cache."""
+    if not allowed and not cache.has(key):
+        raise ConfigError(
+            f"stages skips {stage}, but its output for this config is not cached ({key}); add {stage} to stages"
+        )
+
+
+def _config_dict(obj: Any) -> dict[str, Any]:
+    return dataclasses.asdict(obj)
+
+
+def episode_series(rewards: np.ndarray, done: np.ndarray) -> dict[str, list[float]]:
+    """Per-episode return and length, keyed by the environment step at which each ended."""
+    ends = np.flatnonzero(done)
+    returns = np.add.reduceat(rewards, np.r_[0, ends[:-1] + 1]) if len(ends) else np.array([])
+    lengths = np.diff(np.r_[-1, ends])
+    return {"step": (ends + 1).tolist(), "episode_reward": returns.tolist(), "episode_length": lengths.tolist()}
+
+
+# ----------------------------------------------------------------------------- collect
+def _mixed_policy(env: Any, succeed_prob: float):
+    """Uniform random, but with probability ``succeed_prob`` a random state-changing action."""
+    base = env.unwrapped
+    if not hasattr(base, "successful_action_mask"):
+        raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); {env.spec.id} has none")
+
+    def policy(obs: Any, rng: np.random.Generator) -> int:
+        if rng.random() < succeed_prob:
+            candidates = np.flatnonzero(base.successful_action_mask())
+            if len(candidates):
+                return int(rng.choice(candidates))
+        return int(rng.integers(env.action_space.n))
+
+    return policy
+
+
+def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> StageResult:
+    """Collect experience (random, mixed or DQN) and keep the last ``collect.last_n`` transitions."""
+    spec = {"env": _config_dict(cfg.env), "collect": _config_dict(cfg.collect), "seed": cfg.seed}
+    if cfg.collect.name != "dqn":
+        spec["collect"].pop("dqn")
+    if cfg.collect.name != "mixed":
+        spec["collect"].pop("succeed_prob")
+    key = stage_key("collect", spec)
+    require_cached("collect", cache, key, allowed)
+
+    def compute(out: Path) -> None:
+        from opi_runner.experience import collect_random
+
+        series: dict[str, list[float]] = {}
+        if cfg.collect.name == "dqn":
+            from opi_runner.dqn import DQNConfig, collect_with_dqn
+
+            d = cfg.collect.dqn
+            dqn_cfg = DQNConfig(
+                total_steps=cfg.collect.steps,
+                optimizer=d.optimizer,
+                learning_rate=d.learning_rate,
+                momentum=d.momentum,
+                buffer_size=d.buffer_size,
+                batch_size=d.batch_size,
+                gamma=d.gamma,
+                learning_starts=d.learning_starts,
+                target_update_interval=d.target_update_interval,
+                train_freq=d.train_freq,
+                gradient_steps=d.gradient_steps,
+                exploration_initial_eps=d.exploration_initial_eps,
+                exploration_final_eps=d.exploration_final_eps,
+                exploration_steps=d.exploration_steps,
+                n_envs=d.n_envs,
+                second_stride=d.second_stride,
+            )
+            store, model, info = collect_with_dqn(
+                cfg.env.id, dict(cfg.env.kwargs), dqn_cfg, seed=cfg.seed,
+                last_n=cfg.collect.last_n, device=cfg.device, progress=show_progress(),
+            )
+            model.save(out / "dqn.zip")
+            series = {k: list(map(float, v)) for k, v in info.items() if isinstance(v, (list, tuple, np.ndarray))}
+        else:
+            env = make_env(cfg.env)
+            policy = _mixed_policy(env, cfg.collect.succeed_prob) if cfg.collect.name == "mixed" else None
+            full = collect_random(env, cfg.collect.steps, seed=cfg.seed, progress=show_progress(), policy=policy)
+            env.close()
+            series = episode_series(full.rewards, full.terminated | full.truncated)
+            store = full.last(cfg.collect.last_n)
+        store.save(out / "dataset.npz")
+        (out / "series.json").write_text(json.dumps(series))
+
+    path, cached = cache.get_or_compute(key, compute)
+    from opi_runner.experience import TransitionStore
+
+    store = TransitionStore.load(path / "dataset.npz", expect_env_id=cfg.env.id)
+    metrics = {
+        "collect/dataset_size": float(len(store)),
+        "collect/rewarded_transitions": float(np.sum(store.rewards != np.median(store.rewards))),
+        "collect/goal_transitions": float(np.sum(store.terminated)),
+        "collect/episodes": float(len(json.loads((path / "series.json").read_text()).get("step", []))),
+    }
+    return StageResult(key, path, cached, metrics)
+
+
+def collect_series(result: StageResult) -> dict[str, list[float]]:
+    path = result.path / "series.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+# ----------------------------------------------------------------------------- partition
+def make_classifier_factory(cfg: RunConfig, env: Any):
+    """A zero-argument factory of fresh classifiers (OPI trains a new one every iteration)."""
+    from opi_runner import classifiers
+
+    num_actions = int(env.action_space.n)
+    if cfg.classifier.name == "decision_tree":
+        return lambda: classifiers.DecisionTreeBlockClassifier(num_actions, observation_space=env.observation_space)
+    if cfg.classifier.name == "knn":
+        return lambda: classifiers.NearestNeighbourBlockClassifier(num_actions, observation_space=env.observation_space)
+    image = env.observation_space["image"] if hasattr(env.observation_space, "spaces") else None
+    if image is None:
+        raise ConfigError(f"classifier=drn needs an image observation (the pucks world); env={cfg.env.name} has none")
+    d = cfg.classifier.drn
+    return lambda: classifiers.DRNBlockClassifier(
+        image_size=int(image.shape[-1]), steps=d.steps, batch_size=d.batch_size,
+        learning_rate=d.learning_rate, weight_decay=d.weight_decay, width=d.width,
+        eval_every=d.eval_every, device=cfg.device,
+    )
+
+
+def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, allowed: bool = True) -> StageResult:
+    """Online Partition Iteration on the collected dataset."""
+    spec = {
+        "classifier": _config_dict(cfg.classifier),
+        "thresholds": _config_dict(cfg.thresholds),
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
+    if cfg.classifier.name != "drn":
+        spec["classifier"].pop("drn")
+    key = stage_key("partition", spec, {"collect": collected.key})
+    require_cached("partition", cache, key, allowed)
+
+    def compute(out: Path) -> None:
+        from opi_runner.experience import TransitionStore
+        from opi_runner.opi import OPIConfig, online_partition_iteration
+
+        store = TransitionStore.load(collected.path / "dataset.npz")
+        env = make_env(cfg.env)
+        t = cfg.thresholds
+        opi_cfg = OPIConfig(ta=t.ta, tc=t.tc, max_blocks=t.max_blocks, max_iterations=t.max_iterations, ta_counts=t.ta_counts)
+        result = online_partition_iteration(
+            store, make_classifier_factory(cfg, env), opi_cfg, seed=cfg.seed, progress=show_progress()
+        )
+        env.close()
+        with open(out / "partition.pkl", "wb") as fh:
+            pickle.dump(result, fh)
+
+    path, cached = cache.get_or_compute(key, compute)
+    return StageResult(key, path, cached)
+
+
+def load_partition(result: StageResult):
+    with open(result.path / "partition.pkl", "rb") as fh:
+        return pickle.load(fh)

@@ -1,0 +1,255 @@
+"""MLflow tracking: one run per Hydra job, one parent run per multirun, FAILED/KILLED on errors.
+
+The store is a local sqlite file (MLflow 3 refuses ``file:`` stores by default) with artifacts
+in the project's ``mlruns/``. The store and the parent run are created once, in the process
+that launches the sweep, before any job starts: parallel jobs then only insert rows, which
+sqlite serialises, instead of racing on the schema migration.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import tempfile
+import time
+import traceback
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+PARENT_RUN_FILE = "mlflow_parent_run_id"
+CONFIG_HASH_TAG = "opi.config_hash"
+_RETRIES = 8
+
+
+class JobTerminated(BaseException):
+    """Raised in a job on SIGTERM so the run ends KILLED (BaseException: not caught as an error)."""
+
+
+def _retry(fn, *args, **kwargs):
+    """Call an MLflow function, retrying briefly when sqlite reports a locked database."""
+    for attempt in range(_RETRIES):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - MLflow wraps sqlite errors in its own types
+            if "locked" not in str(exc).lower() or attempt == _RETRIES - 1:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
+def setup_experiment(uri: str, artifact_root: str, experiment: str) -> str:
+    """Point MLflow at ``uri`` and return the id of ``experiment``, creating it if needed."""
+    import mlflow
+
+    mlflow.set_tracking_uri(uri)
+    client = mlflow.MlflowClient(uri)
+    found = _retry(client.get_experiment_by_name, experiment)
+    if found is not None:
+        return found.experiment_id
+    Path(artifact_root).mkdir(parents=True, exist_ok=True)
+    try:
+        return _retry(
+            client.create_experiment,
+            experiment,
+            artifact_location=Path(artifact_root, experiment).resolve().as_uri(),
+        )
+    except Exception:  # noqa: BLE001 - another process created it first
+        return _retry(client.get_experiment_by_name, experiment).experiment_id
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``; lists stay values (MLflow params are strings)."""
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """Stable hash of a resolved config (what decides whether two jobs are the same job)."""
+    blob = json.dumps(config, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def git_state(root: Path) -> dict[str, str]:
+    """The commit and dirty flag of the project checkout ("unknown" outside a git repo)."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root, capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()
+        return {"git.commit": commit, "git.dirty": str(bool(dirty)).lower()}
+    except (OSError, subprocess.SubprocessError):
+        return {"git.commit": "unknown", "git.dirty": "unknown"}
+
+
+def find_finished(uri: str, experiment_id: str, digest: str) -> str | None:
+    """Id of a FINISHED run with this config hash, if any."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    runs = _retry(
+        client.search_runs,
+        [experiment_id],
+        filter_string=f"tags.`{CONFIG_HASH_TAG}` = '{digest}' and attributes.status = 'FINISHED'",
+        max_results=1,
+    )
+    return runs[0].info.run_id if runs else None
+
+
+class Tracker:
+    """What the pipeline logs through; the MLflow-backed one and a no-op one share it."""
+
+    run_id: str | None = None
+
+    def log_params(self, params: Mapping[str, Any]) -> None: ...
+    def set_tags(self, tags: Mapping[str, Any]) -> None: ...
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None: ...
+    def log_series(self, name: str, steps: Sequence[int], values: Sequence[float]) -> None: ...
+    def log_artifact(self, path: Path, subdir: str | None = None) -> None: ...
+    def log_text(self, text: str, name: str) -> None: ...
+
+
+class MlflowTracker(Tracker):
+    """Logs to the active MLflow run, batching per-step series."""
+
+    def __init__(self, uri: str, run_id: str) -> None:
+        import mlflow
+
+        self.client = mlflow.MlflowClient(uri)
+        self.run_id = run_id
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        items = [Param(k[:250], str(v)[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), 100):
+            _retry(self.client.log_batch, self.run_id, params=items[i : i + 100])
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        from mlflow.entities import RunTag
+
+        _retry(self.client.log_batch, self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(k, float(v), now, int(step or 0)) for k, v in metrics.items()]
+        if items:
+            _retry(self.client.log_batch, self.run_id, metrics=items)
+
+    def log_series(self, name: str, steps: Sequence[int], values: Sequence[float]) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(name, float(v), now, int(s)) for s, v in zip(steps, values)]
+        for i in range(0, len(items), 1000):
+            _retry(self.client.log_batch, self.run_id, metrics=items[i : i + 1000])
+
+    def log_artifact(self, path: Path, subdir: str | None = None) -> None:
+        _retry(self.client.log_artifact, self.run_id, str(path), subdir)
+
+    def log_text(self, text: str, name: str) -> None:
+        _retry(self.client.log_text, self.run_id, text, name)
+
+
+class NullTracker(Tracker):
+    """Tracking disabled (``tracking.enabled=false``): the pipeline runs the same, logs nothing."""
+
+
+@contextlib.contextmanager
+def sigterm_as_exception() -> Iterator[None]:
+    """Turn SIGTERM into :class:`JobTerminated` for the duration (main thread only)."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise JobTerminated(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (some launchers): nothing to install
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def mlflow_job_run(
+    uri: str,
+    experiment_id: str,
+    run_name: str,
+    tags: Mapping[str, str],
+    parent_run_id: str | None,
+) -> Iterator[MlflowTracker]:
+    """One MLflow run for one job: FINISHED on success, FAILED with the traceback as an
+    artifact on an exception, KILLED on SIGINT/SIGTERM. The exception is re-raised."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    all_tags = dict(tags)
+    if parent_run_id:
+        all_tags["mlflow.parentRunId"] = parent_run_id
+    run = _retry(client.create_run, experiment_id, run_name=run_name, tags=all_tags)
+    tracker = MlflowTracker(uri, run.info.run_id)
+    try:
+        with sigterm_as_exception():
+            yield tracker
+    except (KeyboardInterrupt, JobTerminated):
+        _retry(client.set_terminated, run.info.run_id, "KILLED")
+        raise
+    except BaseException:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp, "traceback.txt")
+            path.write_text(traceback.format_exc())
+            with contextlib.suppress(Exception):
+                tracker.log_artifact(path)
+        _retry(client.set_terminated, run.info.run_id, "FAILED")
+        raise
+    else:
+        _retry(client.set_terminated, run.info.run_id, "FINISHED")
+
+
+def create_parent_run(uri: str, experiment_id: str, name: str, tags: Mapping[str, str]) -> str:
+    """Create the multirun's parent run (left RUNNING until the sweep ends)."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    return _retry(client.create_run, experiment_id, run_name=name, tags=dict(tags)).info.run_id
+
+
+def finish_parent_run(uri: str, run_id: str) -> str:
+    """End the parent run: FAILED if any child failed or was killed, else FINISHED."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    parent = _retry(client.get_run, run_id)
+    children = _retry(
+        client.search_runs,
+        [parent.info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{run_id}'",
+        max_results=10_000,
+    )
+    bad = [c for c in children if c.info.status in ("FAILED", "KILLED")]
+    status = "FAILED" if bad else "FINISHED"
+    _retry(client.set_terminated, run_id, status)
+    return status
+
+
+def read_parent_run_id(sweep_dir: str | os.PathLike[str]) -> str | None:
+    path = Path(sweep_dir, PARENT_RUN_FILE)
+    return path.read_text().strip() if path.exists() else None

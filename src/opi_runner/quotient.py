@@ -1,0 +1,277 @@
+"""The quotient MDP induced by an OPI partition (Definition 7), planning in it, and acting
+with it in the real MDP (SPEC 4).
+
+Abstract states are the distinct state keys (sets of blocks) seen in the data, the goal key
+included; the abstract actions of a state are the blocks in its key; block ``b`` leads to
+the key most of its transitions' next states have (majority vote: OPI assumes determinism)
+and pays the block's reward; the goal is absorbing. ``Q(b) = R(b) + gamma * V(next(b))``
+depends only on the block, so a state whose key never appeared in the data can still act.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.opi import OPIResult
+
+
+class QuotientMDP:
+    """A deterministic abstract MDP over state keys and state-action blocks.
+
+    :param keys: ``(m, K)`` bool: row k holds the blocks (abstract actions) of state k.
+    :param block_next: ``(K,)`` int64 abstract state each block leads to.
+    :param block_rewards: ``(K,)`` reward of each block.
+    :param goal_state: id of the absorbing goal state, -1 when there is none.
+    :param start_states: ids of the abstract states episodes start in.
+    """
+
+    def __init__(
+        self,
+        keys: np.ndarray,
+        block_next: np.ndarray,
+        block_rewards: np.ndarray,
+        goal_state: int = -1,
+        start_states: np.ndarray | None = None,
+    ) -> None:
+        self.keys = np.asarray(keys, dtype=bool)
+        self.block_next = np.asarray(block_next, dtype=np.int64)
+        self.block_rewards = np.asarray(block_rewards, dtype=np.float64)
+        self.goal_state = int(goal_state)
+        self.start_states = np.zeros(0, np.int64) if start_states is None else np.asarray(start_states, np.int64)
+        m, k = self.keys.shape
+        if self.block_next.shape != (k,) or self.block_rewards.shape != (k,):
+            raise ValueError(f"QuotientMDP: keys cover {k} blocks but block_next/block_rewards disagree")
+        if k and (self.block_next.min() < 0 or self.block_next.max() >= m):
+            raise ValueError(f"QuotientMDP: block_next must lie in [0, {m})")
+        if not -1 <= self.goal_state < m:
+            raise ValueError(f"QuotientMDP: goal_state must be -1 or in [0, {m}), got {goal_state}")
+        self._index = {row.tobytes(): i for i, row in enumerate(self.keys)}
+
+    @classmethod
+    def from_partition(cls, result: OPIResult) -> QuotientMDP:
+        """The quotient MDP of an OPI partition (next states by majority vote per block)."""
+        m, k = result.keys.shape
+        votes = np.bincount(result.block_labels * m + result.next_keys, minlength=k * m).reshape(k, m)
+        starts = np.unique(result.start_keys[result.start_keys >= 0])
+        return cls(result.keys, votes.argmax(axis=1), result.block_rewards, result.goal_key, starts)
+
+    # ----------------------------------------------------------------- structure
+    @property
+    def num_states(self) -> int:
+        """Number of abstract states (the goal included)."""
+        return int(self.keys.shape[0])
+
+    @property
+    def num_blocks(self) -> int:
+        """Number of state-action blocks (abstract actions over all states)."""
+        return int(self.keys.shape[1])
+
+    @property
+    def num_abstract_actions(self) -> int:
+        """Number of (abstract state, block) pairs: the abstract actions of Definition 7."""
+        return int(self.keys.sum())
+
+    def state_actions(self, state: int) -> np.ndarray:
+        """Blocks available in abstract state ``state``."""
+        return np.flatnonzero(self.keys[state])
+
+    def state_of_key(self, membership: np.ndarray) -> int:
+        """Abstract state with this set of blocks, -1 when no state has it."""
+        return self._index.get(np.asarray(membership, dtype=bool).tobytes(), -1)
+
+    # ----------------------------------------------------------------- planning
+    def _solve(
+        self, rewards: np.ndarray, absorbing: np.ndarray, gamma: float, tol: float, max_iterations: int
+    ) -> np.ndarray:
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if tol <= 0:
+            raise ValueError(f"tol must be > 0, got {tol}")
+        q = np.zeros(self.num_blocks)
+        for _ in range(max_iterations):
+            values = self.values(q)
+            values[absorbing] = 0.0
+            new = rewards + gamma * values[self.block_next]
+            delta = np.max(np.abs(new - q), initial=0.0)
+            q = new
+            if delta < tol:
+                break
+        return q
+
+    def values(self, q: np.ndarray) -> np.ndarray:
+        """``V(k) = max over the blocks of k of q``; 0 for a state without blocks (the goal)."""
+        best = np.where(self.keys, np.asarray(q)[None, :], -np.inf).max(axis=1, initial=-np.inf)
+        return np.where(np.isfinite(best), best, 0.0)
+
+    def value_iteration(self, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000) -> np.ndarray:
+        """Optimal ``Q`` of every block (reference: gamma 0.99, stop at max change < 1e-3)."""
+        absorbing = np.zeros(self.num_states, dtype=bool)
+        if self.goal_state >= 0:
+            absorbing[self.goal_state] = True
+        return self._solve(self.block_rewards, absorbing, gamma, tol, max_iterations)
+
+    def plan_to(
+        self, target_state: int, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000
+    ) -> np.ndarray:
+        """``Q`` of every block for reaching ``target_state``: reward 1 on the step into it,
+        0 otherwise; the target and the goal are absorbing (the policy of an option)."""
+        if not 0 <= target_state < self.num_states:
+            raise ValueError(f"target_state must be in [0, {self.num_states}), got {target_state}")
+        absorbing = np.zeros(self.num_states, dtype=bool)
+        absorbing[target_state] = True
+        if self.goal_state >= 0:
+            absorbing[self.goal_state] = True
+        rewards = (self.block_next == target_state).astype(np.float64)
+        return self._solve(rewards, absorbing, gamma, tol, max_iterations)
+
+
+def _single(obs: Any) -> Any:
+    """A batch of one observation."""
+    if isinstance(obs, dict):
+        return {key: np.asarray(value)[None] for key, value in obs.items()}
+    return np.asarray(obs)[None]
+
+
+class QuotientPolicy:
+    """Acts in the real MDP with a quotient MDP's Q-values (SPEC 4).
+
+    ``act`` predicts the block of every action with the classifier, keeps the predictions
+    with confidence >= ``tc`` (all of them when none passes), takes the kept block with the
+    highest Q (ties broken by the block's highest confidence, then its id) and samples one
+    action of that block in proportion to the classifier's confidence.
+
+    :param quotient: the quotient MDP.
+    :param classifier: the classifier OPI trained on the final partition.
+    :param tc: confidence threshold in [0, 1].
+    :param rng: a numpy Generator or a seed.
+    :param q_values: ``Q`` per block; default ``quotient.value_iteration()``. Pass
+        ``quotient.plan_to(target)`` for an option's policy.
+    """
+
+    def __init__(
+        self,
+        quotient: QuotientMDP,
+        classifier: StateActionClassifier,
+        tc: float = 0.0,
+        rng: np.random.Generator | int | None = None,
+        q_values: np.ndarray | None = None,
+    ) -> None:
+        if not 0.0 <= tc <= 1.0:
+            raise ValueError(f"tc must be in [0, 1], got {tc}")
+        self.quotient = quotient
+        self.classifier = classifier
+        self.tc = float(tc)
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.q_values = quotient.value_iteration() if q_values is None else np.asarray(q_values, dtype=np.float64)
+        if self.q_values.shape != (quotient.num_blocks,):
+            raise ValueError(f"q_values must have shape ({quotient.num_blocks},), got {self.q_values.shape}")
+
+    def predict(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(blocks, confidence, keep)``: the ``(A,)`` predicted block and confidence of each
+        action of ``obs`` and which predictions pass ``tc``."""
+        blocks, confidence = self.classifier.predict_all_actions(_single(obs))
+        blocks, confidence = blocks[0], confidence[0]
+        keep = confidence >= self.tc
+        if not keep.any():
+            keep = np.ones_like(keep)
+        return blocks, confidence, keep
+
+    def abstract_state(self, obs: Any) -> int:
+        """The abstract state of ``obs`` (its key's id), -1 for a key absent from the data."""
+        blocks, _, keep = self.predict(obs)
+        membership = np.zeros(self.quotient.num_blocks, dtype=bool)
+        membership[blocks[keep]] = True
+        return self.quotient.state_of_key(membership)
+
+    def act(self, obs: Any) -> int:
+        """One action for observation ``obs``."""
+        blocks, confidence, keep = self.predict(obs)
+        candidates = np.unique(blocks[keep])
+        q = self.q_values[candidates]
+        tied = candidates[q >= q.max() - 1e-9 * max(1.0, abs(q.max()))]
+        if tied.size > 1:
+            # SPEC 7: break ties by confidence, not by set order.
+            best_conf = np.array([confidence[keep & (blocks == b)].max() for b in tied])
+            block = tied[int(np.argmax(best_conf))]
+        else:
+            block = tied[0]
+        actions = np.flatnonzero(keep & (blocks == block))
+        weights = confidence[actions].astype(np.float64)
+        weights = weights / weights.sum() if weights.sum() > 0 else None
+        return int(self.rng.choice(actions, p=weights))
+
+
+class _Actor(Protocol):
+    def act(self, obs: Any) -> int: ...
+
+
+@dataclass
+class EvaluationResult:
+    """Outcome of :func:`evaluate`.
+
+    :ivar mean_reward: mean per-episode return (Figure 5's y axis).
+    :ivar episode_rewards: ``(episodes,)`` return of each episode.
+    :ivar episode_lengths: ``(episodes,)`` number of steps of each episode.
+    :ivar successes: ``(episodes,)`` bool: the episode reached the goal.
+    :ivar success_rate: fraction of successful episodes.
+    """
+
+    mean_reward: float
+    episode_rewards: np.ndarray
+    episode_lengths: np.ndarray
+    successes: np.ndarray
+    success_rate: float
+
+
+def evaluate(
+    env: gym.Env,
+    policy: _Actor,
+    episodes: int = 50,
+    seed: int = 0,
+    start_states: Sequence[Any] | None = None,
+    progress: bool = False,
+    max_steps: int = 10_000,
+) -> EvaluationResult:
+    """Run ``policy`` for ``episodes`` episodes and summarise the returns.
+
+    The env is reset with ``seed`` on the first episode and unseeded afterwards (its RNG runs
+    on). With ``start_states``, episode i starts in ``start_states[i % len(start_states)]``
+    via ``reset(options={"state": ...})``. An episode succeeds when ``info["is_success"]``
+    says so or, without that key, when it terminated with a positive last reward.
+
+    :param max_steps: safety cap on the steps of one episode (the envs truncate earlier).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if start_states is not None and len(start_states) == 0:
+        raise ValueError("start_states must not be empty")
+    rewards = np.zeros(episodes)
+    lengths = np.zeros(episodes, dtype=np.int64)
+    successes = np.zeros(episodes, dtype=bool)
+    for episode in tqdm(range(episodes), disable=not (progress and sys.stdout.isatty()), desc="evaluate"):
+        options = None if start_states is None else {"state": start_states[episode % len(start_states)]}
+        obs, _ = env.reset(seed=seed if episode == 0 else None, options=options)
+        total, steps = 0.0, 0
+        while True:
+            obs, reward, terminated, truncated, info = env.step(policy.act(obs))
+            total += float(reward)
+            steps += 1
+            if terminated or truncated or steps >= max_steps:
+                break
+        rewards[episode], lengths[episode] = total, steps
+        successes[episode] = bool(info["is_success"]) if "is_success" in info else bool(terminated and reward > 0)
+    return EvaluationResult(
+        mean_reward=float(rewards.mean()),
+        episode_rewards=rewards,
+        episode_lengths=lengths,
+        successes=successes,
+        success_rate=float(successes.mean()),
+    )

@@ -1,0 +1,82 @@
+"""Every config group option composes at scale=smoke and passes validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import opi_runner.pipeline  # noqa: F401  (schema and resolvers)
+from opi_runner.pipeline.job import load_config
+from opi_runner.pipeline.schema import ConfigError, RunConfig
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
+GROUPS = ["env", "collect", "classifier", "thresholds", "plan", "transfer", "scale", "tracking"]
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+def compose_run(*overrides: str) -> RunConfig:
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=list(overrides))
+    return load_config(cfg)
+
+
+CASES = [(g, o) for g in GROUPS for o in options(g)]
+
+
+@pytest.mark.parametrize(("group", "option"), CASES, ids=[f"{g}={o}" for g, o in CASES])
+def test_every_option_composes_at_smoke(group: str, option: str) -> None:
+    extra = []
+    if group == "transfer" and option != "none":
+        source = OmegaConf.load(CONF / "transfer" / f"{option}.yaml").source
+        extra = [f"env={source}"]
+    cfg = compose_run(f"{group}={option}", "scale=smoke", *extra)
+    assert cfg.scale.name == "smoke"
+    if group in ("env", "collect", "classifier", "transfer"):
+        assert getattr(cfg, group).name == option
+    # Budgets resolve from the env's per-scale table.
+    assert cfg.collect.steps == cfg.env.collect_steps["smoke"]
+
+
+def test_transfer_pair_composes_target_env() -> None:
+    cfg = compose_run("env=pucks_stack2", "transfer=stack2_to_stack3", "scale=paper")
+    assert cfg.transfer.target_env is not None
+    assert cfg.transfer.target_env.id == "opi/PucksStack3-v0"
+    # Paper scale: 112x112 images for source and target alike.
+    assert cfg.env.kwargs["num_cells"] * cfg.env.kwargs["cell_size"] == 112
+    assert cfg.transfer.target_env.kwargs["num_cells"] == 4
+
+
+def test_scales_set_budgets() -> None:
+    smoke = compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", "scale=smoke")
+    paper = compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", "scale=paper")
+    assert smoke.collect.steps < paper.collect.steps == 800_000
+    assert paper.classifier.drn.steps == 1500 and paper.collect.dqn.exploration_steps == 40_000
+    assert paper.collect.dqn.second_stride == 2 and smoke.collect.dqn.second_stride == 1
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("thresholds.tc=1.5", "thresholds.tc"),
+        ("thresholds.ta=-1", "thresholds.ta"),
+        ("thresholds.max_blocks=1", "thresholds.max_blocks"),
+        ("env.goal_height=5", "env.goal_height"),
+        ("env.goal_position=4", "env.goal_position"),
+        ("plan.episodes=0", "plan.episodes"),
+        ("device=tpu", "device"),
+    ],
+)
+def test_out_of_range_values_name_their_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        compose_run(override)
+
+
+def test_blocks_world_task_reaches_env_kwargs() -> None:
+    cfg = compose_run("env.goal_position=3", "env.goal_height=2")
+    assert cfg.env.kwargs["goal_position"] == 3 and cfg.env.kwargs["goal_height"] == 2

@@ -1,0 +1,61 @@
+"""run.py end to end as a subprocess at scale=smoke, into a temporary MLflow store."""
+
+from __future__ import annotations
+
+import pytest
+
+
+def finished(runs):
+    return [r for r in runs if r.info.status == "FINISHED"]
+
+
+@pytest.mark.parametrize("env", ["blocks_world", "grid_pucks"])
+def test_tabular_envs_end_to_end(runner, env: str) -> None:
+    proc = runner(f"env={env}", "scale=smoke")
+    assert "plan/mean_episode_reward" in proc.stdout and "make ui" in proc.stdout
+    (run,) = runner.runs()
+    assert run.info.status == "FINISHED"
+    m, tags, params = run.data.metrics, run.data.tags, run.data.params
+    for key in ("partition/num_blocks", "partition/num_state_blocks", "partition/minimal_blocks",
+                "partition/minimal_state_blocks", "partition/ari", "plan/mean_episode_reward",
+                "plan/optimal_episode_reward"):
+        assert key in m, key
+    assert m["plan/mean_episode_reward"] <= m["plan/optimal_episode_reward"] + 1e-9
+    assert tags["opi.seed"] == "0" and "git.commit" in tags and tags["opi.cache.collect"].startswith("collect-")
+    assert params["env.name"] == env and params["scale.name"] == "smoke"
+    import mlflow
+
+    client = mlflow.MlflowClient(runner.uri)
+    history = client.get_metric_history(run.info.run_id, "collect/episode_reward")
+    assert len(history) > 1 and len({h.step for h in history}) == len(history)
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"config", "pictures"} <= artifacts
+
+
+def test_repeated_command_recomputes_nothing(runner) -> None:
+    runner("scale=smoke")
+    second = runner("scale=smoke")
+    log = second.stdout + second.stderr
+    for stage in ("collect", "partition", "plan"):
+        assert f"cache hit {stage}-" in log
+    a, b = runner.runs()
+    assert a.data.metrics["plan/mean_episode_reward"] == b.data.metrics["plan/mean_episode_reward"]
+
+
+def test_stage_subset_needs_cached_inputs(runner) -> None:
+    proc = runner("scale=smoke", "stages=[partition]", check=False)
+    assert proc.returncode == 2 and "add collect to stages" in proc.stderr
+    runner("scale=smoke", "stages=[collect]")
+    runner("scale=smoke", "stages=[partition]")
+    runs = runner.runs()
+    assert "partition/num_blocks" in runs[0].data.metrics and "plan/mean_episode_reward" not in runs[0].data.metrics
+
+
+@pytest.mark.slow
+def test_pucks_dqn_drn_end_to_end(runner) -> None:
+    runner("env=pucks_stack2", "collect=dqn", "classifier=drn", "thresholds=pucks", "scale=smoke")
+    (run,) = finished(runner.runs())
+    m = run.data.metrics
+    assert m["collect/dataset_size"] == 300
+    assert "partition/num_blocks" in m and "plan/mean_episode_reward" in m
+    assert "partition/ari" in m  # scored against the ground-truth labels
