@@ -35,6 +35,9 @@ test: install
 
 bench: install
 	$(PY) bench/bench_envs.py
+	$(PY) bench/bench_opi.py
+	$(PY) bench/bench_drn.py
+	$(PY) bench/bench_dqn.py
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000

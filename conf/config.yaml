@@ -24,6 +24,9 @@ cache_dir: ${project_root:}/.cache/stages
 pictures: true
 
 hydra:
+  # Ready-made grids (`+sweep=NAME`) live in multirun_templates/sweep/.
+  searchpath:
+    - file://${oc.env:OPI_PROJECT_ROOT,.}/multirun_templates
   job:
     chdir: false
     env_set:

@@ -1,5 +1,6 @@
 # Dilated residual network (SPEC 3): one forward pass scores every pixel action.
 name: drn
+projection_batch_size: 32
 drn:
   steps: 1500
   batch_size: 64

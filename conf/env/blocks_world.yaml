@@ -10,6 +10,8 @@ kwargs:
   num_positions: 4
   num_distractor_colors: 0
   failure_probability: 0.0
-collect_steps: {smoke: 500, small: 3000, paper: 3000}
+# 15 000 random steps (the paper's per-task budget) visit every state-action pair; at 3 000 the
+# tree mislabels untried pairs and OPI over-splits (tests/core/test_acceptance_tabular.py).
+collect_steps: {smoke: 2000, small: 15000, paper: 15000}
 # The paper caps blocks world at 100 state-action blocks.
 max_blocks: 100

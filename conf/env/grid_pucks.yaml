@@ -4,5 +4,6 @@ id: opi/GridPucks-v0
 kwargs:
   num_cells: 4
   num_pucks: 2
-collect_steps: {smoke: 500, small: 3000, paper: 3000}
+# Random experience needs ~20 000 steps to find the Figure 1 quotient reliably (5/5 seeds).
+collect_steps: {smoke: 2000, small: 20000, paper: 20000}
 max_blocks: 10

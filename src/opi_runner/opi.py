@@ -140,6 +140,25 @@ def project_states(
     return membership, confidence
 
 
+def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(rows, axis=0, return_inverse=True)`` for a 2-D bool array, in the same
+    lexicographic order, via packed bits and ``lexsort`` (much faster for many rows)."""
+    rows = np.asarray(rows, dtype=bool)
+    n, width = rows.shape
+    if n == 0:
+        return rows.copy(), np.zeros(0, dtype=np.int64)
+    packed = np.packbits(rows, axis=1)  # first column = most significant bit: order kept
+    order = np.lexsort(packed.T[::-1])
+    sorted_rows = packed[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
+    group = np.cumsum(new) - 1
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[order] = group
+    table = np.unpackbits(sorted_rows[new], axis=1, count=width).astype(bool)
+    return table, inverse
+
+
 def _key_rows(membership: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """Key rows with a trailing goal column; a goal row has only that column set."""
     rows = np.zeros((len(goal), membership.shape[1] + 1), dtype=bool)
@@ -240,8 +259,7 @@ def online_partition_iteration(
         next_conf[live] = live_conf
         full_membership = np.zeros((n, num_blocks), dtype=bool)
         full_membership[live] = membership
-        key_table, next_keys = np.unique(_key_rows(full_membership, goal), axis=0, return_inverse=True)
-        next_keys = next_keys.reshape(-1)
+        key_table, next_keys = unique_rows(_key_rows(full_membership, goal))
         entry = {"iteration": iteration, "num_blocks": num_blocks, "num_state_blocks": len(key_table)}
         entry.update({key: float(value) for key, value in metrics.items()})
         if final:
@@ -275,13 +293,12 @@ def online_partition_iteration(
     rows = np.concatenate(
         [_key_rows(full_membership, goal), _key_rows(start_membership, np.zeros(len(starts), dtype=bool))]
     )
-    key_table, key_ids = np.unique(rows, axis=0, return_inverse=True)
-    key_ids = key_ids.reshape(-1)
+    key_table, key_ids = unique_rows(rows)
     start_keys = np.full(n, -1, dtype=np.int64)
     start_keys[starts] = key_ids[n:]
     goal_rows = np.flatnonzero(key_table[:, -1])
     block_rewards = np.empty(num_blocks)
-    block_rewards[labels] = store.rewards[np.arange(n)]  # every block holds one reward value
+    block_rewards[labels] = store.rewards  # every block holds one reward value
     return OPIResult(
         block_labels=labels,
         num_blocks=num_blocks,

@@ -1,5 +1,5 @@
-"""The quotient MDP induced by an OPI partition (Definition 7), planning in it, and acting
-with it in the real MDP (SPEC 4).
+"""The quotient MDP induced by an OPI partition (Definition 6 of the paper; Definition 7 is
+the homomorphism onto it), planning in it, and acting with it in the real MDP (SPEC 4).
 
 Abstract states are the distinct state keys (sets of blocks) seen in the data, the goal key
 included; the abstract actions of a state are the blocks in its key; block ``b`` leads to
@@ -76,7 +76,7 @@ class QuotientMDP:
 
     @property
     def num_abstract_actions(self) -> int:
-        """Number of (abstract state, block) pairs: the abstract actions of Definition 7."""
+        """Number of (abstract state, block) pairs: the abstract actions of Definition 6."""
         return int(self.keys.sum())
 
     def state_actions(self, state: int) -> np.ndarray:
@@ -239,15 +239,18 @@ def evaluate(
     start_states: Sequence[Any] | None = None,
     progress: bool = False,
     max_steps: int = 10_000,
+    start_key: str = "state",
 ) -> EvaluationResult:
     """Run ``policy`` for ``episodes`` episodes and summarise the returns.
 
     The env is reset with ``seed`` on the first episode and unseeded afterwards (its RNG runs
     on). With ``start_states``, episode i starts in ``start_states[i % len(start_states)]``
-    via ``reset(options={"state": ...})``. An episode succeeds when ``info["is_success"]``
-    says so or, without that key, when it terminated with a positive last reward.
+    via ``reset(options={start_key: ...})`` (blocks world also takes ``"observation"``).
+    An episode succeeds when ``info["is_success"]`` says so or, without that key, when it
+    terminated with a positive last reward.
 
     :param max_steps: safety cap on the steps of one episode (the envs truncate earlier).
+    :param start_key: the ``reset`` option that carries a start state.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -257,7 +260,7 @@ def evaluate(
     lengths = np.zeros(episodes, dtype=np.int64)
     successes = np.zeros(episodes, dtype=bool)
     for episode in tqdm(range(episodes), disable=not (progress and sys.stdout.isatty()), desc="evaluate"):
-        options = None if start_states is None else {"state": start_states[episode % len(start_states)]}
+        options = None if start_states is None else {start_key: start_states[episode % len(start_states)]}
         obs, _ = env.reset(seed=seed if episode == 0 else None, options=options)
         total, steps = 0.0, 0
         while True:

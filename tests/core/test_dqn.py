@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from gymnasium.envs.registration import register, registry
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import DictReplayBuffer
 
@@ -23,57 +22,16 @@ from opi_runner.dqn import (
     pucks_hit,
     reachable_action_mask,
 )
+from opi_runner.envs.pucks_world import PucksWorldEnv
 
 
-class StandInPucks(gym.Env):
-    """Two pucks, stack them: the pucks world's spaces and rules in miniature (test only)."""
-
-    def __init__(self, size: int = 56, radius: int = 5) -> None:
-        self.size, self.radius = size, radius
-        self.observation_space = spaces.Dict(
-            {"image": spaces.Box(0.0, 2.0, (1, size, size), np.float32), "hand": spaces.Discrete(2)}
-        )
-        self.action_space = spaces.Discrete(size * size)
-        self.yy, self.xx = np.mgrid[:size, :size]
-
-    def _obs(self) -> dict:
-        image = np.zeros((1, self.size, self.size), np.float32)
-        for k, (y, x) in enumerate(self.pucks):
-            if k != self.held:
-                image[0][(self.yy - y) ** 2 + (self.xx - x) ** 2 < self.radius**2] = self.heights[k]
-        return {"image": image, "hand": int(self.held is not None)}
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        r, s = self.radius, self.size
-        while True:
-            self.pucks = [tuple(int(v) for v in self.np_random.integers(r, s - r, 2)) for _ in range(2)]
-            if np.hypot(*np.subtract(*self.pucks)) > 2 * r:
-                break
-        self.heights, self.held, self.t = [1, 1], None, 0
-        return self._obs(), {}
-
-    def step(self, action):
-        y, x = divmod(int(action), self.size)
-        self.t += 1
-        r, label, done = self.radius, 3, False
-        inside = [(y - py) ** 2 + (x - px) ** 2 < r * r for py, px in self.pucks]
-        if self.held is None:
-            if any(inside):
-                self.held, label = int(np.argmax(inside)), 0
-        else:
-            other = 1 - self.held
-            if inside[other]:
-                self.pucks[self.held], self.heights[self.held] = (y, x), 2
-                self.held, label, done = None, 2, True
-            elif r <= y < self.size - r and r <= x < self.size - r and np.hypot(y - self.pucks[other][0], x - self.pucks[other][1]) > 2 * r:
-                self.pucks[self.held], self.held, label = (y, x), None, 1
-        return self._obs(), 10.0 * done, done, self.t >= 20, {"action_label": label}
+# Small pucks world for the SB3 runs: 32x32 with 4x4 Q-maps keeps a gradient step cheap.
+SMALL_ID = "opi/PucksStack2-v0"
+SMALL = {"num_cells": 2, "cell_size": 16, "radius_range": (5, 7)}
 
 
-STAND_IN = "opi_test/StandInPucks-v0"
-if STAND_IN not in registry:
-    register(id=STAND_IN, entry_point=StandInPucks)
+def small_env() -> PucksWorldEnv:
+    return gym.make(SMALL_ID, **SMALL).unwrapped
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -116,9 +74,9 @@ def test_hand_state_selects_the_q_map():
 
 
 def test_sb3_q_values_accept_env_and_replay_hand_layouts():
-    env = StandInPucks()
+    env = small_env()
     q = FCNQValues(env.observation_space, env.action_space, conv_layers=FINE)
-    image = th.rand(2, 1, 56, 56)
+    image = th.rand(2, 1, 32, 32)
     expected = q.fcn(image, th.tensor([1, 0]))
     # VecEnv observations give the hand as (batch,), SB3's replay buffer as (batch, 1).
     for hand in (th.tensor([1.0, 0.0]), th.tensor([[1.0], [0.0]])):
@@ -126,16 +84,16 @@ def test_sb3_q_values_accept_env_and_replay_hand_layouts():
 
 
 def test_greedy_ties_are_broken_at_random():
-    env = StandInPucks()
+    env = small_env()
     q = FCNQValues(env.observation_space, env.action_space, conv_layers=FINE)
-    obs = {"image": th.zeros(400, 1, 56, 56), "hand": th.zeros(400)}
-    values = th.zeros(400, 56 * 56)
-    values[:, [10, 500, 3000]] = 1.0
+    obs = {"image": th.zeros(400, 1, 32, 32), "hand": th.zeros(400)}
+    values = th.zeros(400, 32 * 32)
+    values[:, [10, 500, 1000]] = 1.0
     q.forward = lambda _: values  # fixed Q-values: three tied maxima
     th.manual_seed(0)
     actions = q._predict(obs).numpy()
-    assert set(np.unique(actions)) == {10, 500, 3000}
-    assert min(np.bincount(actions)[[10, 500, 3000]]) > 80
+    assert set(np.unique(actions)) == {10, 500, 1000}
+    assert min(np.bincount(actions)[[10, 500, 1000]]) > 80
     values[:, 500] = 1.0 + 1e-4  # a unique maximum is always taken
     assert np.all(q._predict(obs).numpy() == 500)
 
@@ -147,63 +105,93 @@ def test_invalid_networks_and_spaces_raise():
         FCNQNetwork(56, ((32, 8, 4), (4, 1, 1)))
     with pytest.raises(ValueError, match="image_size"):
         FCNQNetwork(0)
-    env = StandInPucks()
+    env = small_env()
     with pytest.raises(ValueError, match="action_space"):
         FCNQValues(env.observation_space, spaces.Discrete(10))
     with pytest.raises(ValueError, match="observation_space"):
-        FCNQValues(spaces.Box(0, 1, (1, 56, 56)), env.action_space)
+        FCNQValues(spaces.Box(0, 1, (1, 32, 32)), env.action_space)
 
 
 # ------------------------------------------------------------------------- reachable actions
 
 
-def _argmax_pixels(net: FCNQNetwork, maps: th.Tensor) -> np.ndarray:
-    with th.no_grad():
-        values = net.upsample(maps).flatten(start_dim=1)
-    return values.argmax(dim=1).numpy()
+def _greedy_pixels(net: FCNQNetwork, maps: th.Tensor, gen: th.Generator) -> np.ndarray:
+    """Greedy pixel of each coarse map, ties broken at random like the policy does."""
+    hits = []
+    for chunk in maps.split(1024):
+        with th.no_grad():
+            values = net.upsample(chunk).flatten(start_dim=1)
+        scores = th.rand(values.shape, generator=gen, dtype=values.dtype)
+        scores[values < values.max(dim=1, keepdim=True).values] = -1.0
+        hits.append(scores.argmax(dim=1).numpy())
+    return np.concatenate(hits)
 
 
-@pytest.mark.parametrize(("size", "layers"), [(56, PAPER_CONV_LAYERS), (56, FINE), (112, PAPER_CONV_LAYERS)])
-def test_greedy_actions_lie_in_the_reachable_mask(size, layers):
+@pytest.mark.parametrize(("size", "layers", "both_ways"), [(56, PAPER_CONV_LAYERS, True), (56, FINE, True), (112, PAPER_CONV_LAYERS, False)])
+def test_reachable_mask_is_the_set_of_greedy_pixels(size, layers, both_ways):
     net = FCNQNetwork(size, layers)
-    mask = reachable_action_mask(net)
+    mask = reachable_action_mask(net).reshape(-1)
     h = net.map_size
     gen = th.Generator().manual_seed(1)
-    # Random maps, and sharp peaks at every node with random neighbours.
-    random_maps = th.randn(2000, 1, h, h, generator=gen, dtype=th.float64)
-    peaks = th.eye(h * h, dtype=th.float64).reshape(h * h, 1, h, h).repeat(4, 1, 1, 1) * 5.0
+    # Random maps, and sharp peaks at every node over random neighbours.
+    random_maps = th.randn(1000, 1, h, h, generator=gen, dtype=th.float64)
+    repeats = 64 if both_ways else 2
+    peaks = th.eye(h * h, dtype=th.float64).reshape(h * h, 1, h, h).repeat(repeats, 1, 1, 1) * 5.0
     peaks = peaks + th.rand(peaks.shape, generator=gen, dtype=th.float64)
-    hits = np.concatenate([_argmax_pixels(net, random_maps), _argmax_pixels(net, peaks)])
-    assert mask.reshape(-1)[hits].all()
-    # Every peak's maximum is reachable, so every node has reachable pixels nearby.
-    assert mask.any() and not mask.all()
+    hits = np.concatenate([_greedy_pixels(net, random_maps, gen), _greedy_pixels(net, peaks, gen)])
+    assert mask[hits].all()  # no greedy action outside the mask
+    if both_ways:  # and every pixel of the mask is some map's greedy action
+        assert np.array_equal(np.isin(np.arange(size * size), hits), mask)
+    assert not mask.all()
 
 
-def _disc_layouts(size: int, radii: tuple[int, int], count: int, pucks: int, seed: int):
-    """Random non-touching in-bounds puck layouts (SPEC 1.1 start states)."""
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        while True:
-            r = rng.integers(radii[0], radii[1] + 1, pucks)
-            c = np.stack([rng.integers(r, size - r), rng.integers(r, size - r)], axis=1)
-            d = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))
-            if np.all(d[np.triu_indices(pucks, 1)] > (r[:, None] + r[None])[np.triu_indices(pucks, 1)]):
-                yield c, r
-                break
+def _start_layouts(num_cells: int, cell_size: int, count: int):
+    """Puck centres and radii of ``count`` start states of 3-puck stacking (SPEC 1.1)."""
+    env = PucksWorldEnv(task="stack", num_pucks=3, num_cells=num_cells, cell_size=cell_size)
+    for seed in range(count):
+        env.reset(seed=seed)
+        pucks = np.array([puck for stack in env.get_layout().stacks for puck in stack])
+        yield pucks[:, :2], pucks[:, 2]
 
 
-@pytest.mark.parametrize(("size", "radii", "layers", "covers"), [
-    (112, (7, 11), PAPER_CONV_LAYERS, True),
-    (56, (4, 6), FINE, True),
+@pytest.mark.parametrize(("num_cells", "cell_size", "layers", "covers"), [
+    (4, 28, PAPER_CONV_LAYERS, True),  # 112x112, radii 7-11
+    (4, 14, FINE, True),  # 56x56, radii 4-6, second conv stride 1
     # SPEC 8: the paper's network at 56x56 leaves some pucks without a greedy action.
-    (56, (4, 6), PAPER_CONV_LAYERS, False),
+    (4, 14, PAPER_CONV_LAYERS, False),
 ])
-def test_reachable_actions_cover_every_puck(size, radii, layers, covers):
-    mask = reachable_action_mask(FCNQNetwork(size, layers))
-    hit = np.array([pucks_hit(mask, c, r).all() for c, r in _disc_layouts(size, radii, 300, 3, seed=0)])
+def test_reachable_actions_cover_every_puck(num_cells, cell_size, layers, covers):
+    mask = reachable_action_mask(FCNQNetwork(num_cells * cell_size, layers))
+    hit = np.array([pucks_hit(mask, c, r).all() for c, r in _start_layouts(num_cells, cell_size, 300)])
     assert hit.all() == covers
     if not covers:
         assert 0.05 < 1 - hit.mean() < 0.95
+
+
+@pytest.mark.parametrize(("num_cells", "cell_size", "layers", "num_pucks"), [
+    (4, 28, PAPER_CONV_LAYERS, 2),
+    (4, 28, PAPER_CONV_LAYERS, 3),
+    (4, 14, FINE, 3),
+])
+def test_every_action_type_of_visited_states_has_a_greedy_pixel(num_cells, cell_size, layers, num_pucks):
+    """Along a walk through stacking states, each ground-truth label present has a reachable pixel."""
+    mask = reachable_action_mask(FCNQNetwork(num_cells * cell_size, layers)).reshape(-1)
+    env = PucksWorldEnv(task="stack", num_pucks=num_pucks, num_cells=num_cells, cell_size=cell_size)
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    labels_seen = set()
+    for step in range(2000):
+        if step % 10 == 0:
+            labels = env.label_all_actions()
+            assert set(np.unique(labels[mask])) == set(np.unique(labels))
+            labels_seen |= set(np.unique(labels))
+        succeeding = np.flatnonzero(env.successful_action_mask())
+        # Mostly successful actions, so that the walk builds stacks.
+        action = rng.choice(succeeding) if rng.random() < 0.7 else rng.integers(env.action_space.n)
+        _, _, terminated, truncated, _ = env.step(int(action))
+        if terminated or truncated:
+            env.reset()
+    assert labels_seen == set(range(len(env.label_names)))
 
 
 def test_pucks_hit_uses_the_strict_disc():
@@ -218,30 +206,46 @@ def test_pucks_hit_uses_the_strict_disc():
 
 
 def test_sb3_dqn_learns_with_the_fcn_policy():
-    env = StandInPucks()
-    config = DQNConfig(total_timesteps=200, learning_starts=50, output_stride=4, optimizer="adam")
+    env = small_env()
+    config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam")
     model = make_dqn(env, config, seed=0, device="cpu")
     assert isinstance(model.policy, FCNDQNPolicy)
     assert isinstance(model.replay_buffer, DictReplayBuffer)
     assert isinstance(model.q_net, FCNQValues) and isinstance(model.q_net_target, FCNQValues)
     before = [p.detach().clone() for p in model.q_net.parameters()]
-    model.learn(200)
-    assert model._n_updates == 200 - 50
+    model.learn(100)
+    assert model._n_updates == 100 - 60
     assert any(not th.equal(a, b) for a, b in zip(before, model.q_net.parameters()))
+    # The target network started as a copy and was copied again at step 100.
+    assert any(not th.equal(a, b) for a, b in zip(before, model.q_net_target.parameters()))
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
-    assert 0 <= int(action) < 56 * 56
+    assert 0 <= int(action) < 32 * 32
+
+
+def test_saved_model_loads_with_the_same_q_values(tmp_path):
+    env = small_env()
+    config = DQNConfig(second_stride=1, optimizer="momentum")
+    model = make_dqn(env, config, seed=0, device="cpu")
+    model.save(tmp_path / "dqn.zip")
+    loaded = DQN.load(tmp_path / "dqn.zip", device="cpu")
+    assert loaded.policy.conv_layers == config.conv_layers
+    assert type(loaded.policy.optimizer) is th.optim.SGD
+    obs, _ = env.reset(seed=1)
+    tensor, _ = model.policy.obs_to_tensor(obs)
+    with th.no_grad():
+        th.testing.assert_close(loaded.q_net(tensor), model.q_net(tensor))
 
 
 @pytest.mark.parametrize(("optimizer", "cls"), [("momentum", th.optim.SGD), ("adam", th.optim.Adam)])
 def test_optimizer_choice(optimizer, cls):
-    model = make_dqn(StandInPucks(), DQNConfig(optimizer=optimizer, output_stride=4), seed=0, device="cpu")
+    model = make_dqn(small_env(), DQNConfig(optimizer=optimizer), seed=0, device="cpu")
     assert type(model.policy.optimizer) is cls
     assert model.policy.optimizer.defaults["lr"] == pytest.approx(1e-4)
     if optimizer == "momentum":
         assert model.policy.optimizer.defaults["momentum"] == pytest.approx(0.9)
 
 
-@pytest.mark.parametrize("bad", [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(output_stride=3), dict(learning_starts=-1), dict(n_envs=0)])
+@pytest.mark.parametrize("bad", [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3), dict(learning_starts=-1), dict(n_envs=0)])
 def test_invalid_config_raises(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         DQNConfig(**bad)
@@ -260,57 +264,74 @@ def _check_store(store, n_envs: int) -> None:
         assert store.is_start[j] == done[i]
         if not done[i]:
             assert _equal_obs(nxt, obs, i, j)
+    # A start state holds every puck on the ground with an empty hand.
+    assert np.all(obs["image"][store.is_start].max(axis=(1, 2, 3)) == 1.0)
+    assert np.all(obs["hand"][store.is_start] == 0)
     # The goal's observation (a stack of two, hand empty) survives SB3's auto-reset.
     goal = np.nonzero(store.terminated)[0]
     assert len(goal) > 0
     for i in goal:
         assert nxt["image"][i].max() == 2.0 and nxt["hand"][i] == 0
-        assert store.rewards[i] == 10.0
+        if i + n_envs < n:  # the next row starts a new episode
+            assert not _equal_obs(nxt, obs, i, i + n_envs)
+    assert np.all(store.rewards[store.terminated] == 10.0)
     assert np.all(store.rewards[~store.terminated] == 0.0)
-    # Truncation comes from the env's own flag.
+    # Truncation comes from the env's own flag, after its 20 steps.
     assert store.truncated.any()
 
 
 def test_collect_with_dqn_returns_consistent_last_transitions():
-    config = DQNConfig(total_timesteps=400, learning_starts=50, output_stride=4, exploration_steps=400)
-    store, model, metrics = collect_with_dqn(STAND_IN, {"radius": 8}, config, seed=3, last_n=300, device="cpu")
+    config = DQNConfig(total_steps=400, learning_starts=340, exploration_steps=400)
+    store, model, metrics = collect_with_dqn(SMALL_ID, SMALL, config, seed=3, last_n=300, device="cpu")
     assert len(store) == 300 and isinstance(model, DQN)
-    assert store.observations["image"].shape == (300, 1, 56, 56)
-    assert store.env_id == STAND_IN and store.env_kwargs["radius"] == 8
+    assert store.observations["image"].shape == (300, 1, 32, 32)
+    assert store.env_id == SMALL_ID and store.env_kwargs["cell_size"] == 16
     _check_store(store, n_envs=1)
-    assert store.labels is not None and set(np.unique(store.labels)) <= {0, 1, 2, 3}
+    names = small_env().label_names
+    assert store.labels is not None and set(np.unique(store.labels)) <= set(range(len(names)))
     # Labels follow the transitions: a successful pick fills the hand.
-    picked = store.labels == 0
-    assert np.all(store.next_observations["hand"][picked] == 1)
+    picked = store.labels == names.index("pick a ground puck")
+    assert picked.any() and np.all(store.next_observations["hand"][picked] == 1)
     # Metrics: one entry per episode, per update and per step.
-    ends = metrics["episode_end_step"]
+    ends = metrics["step"]
     assert np.all(np.diff(ends) > 0) and ends[-1] <= 400
     assert metrics["episode_success"].sum() >= store.terminated.sum()
     assert np.array_equal(metrics["episode_reward"] == 10.0, metrics["episode_success"])
-    assert len(metrics["loss"]) == 400 - 50 and np.all(metrics["loss_step"] > 50)
-    steps = np.arange(400)
-    np.testing.assert_allclose(metrics["epsilon"][1:], 1.0 - 0.9 * steps[1:] / 400, atol=1e-9)
+    assert np.all(metrics["episode_length"][~metrics["episode_success"]] == 20)
+    assert len(metrics["loss"]) == 400 - 340 and np.all(metrics["loss_step"] > 340)
+    assert np.array_equal(metrics["epsilon_step"], np.arange(1, 401))
+    np.testing.assert_allclose(metrics["epsilon"], 1.0 - 0.9 * (metrics["epsilon_step"] - 1) / 400, atol=1e-9)
+
+
+def test_long_runs_thin_the_loss_and_epsilon_series():
+    config = DQNConfig(total_steps=2100, learning_starts=2000, exploration_steps=2100)
+    _, model, metrics = collect_with_dqn(SMALL_ID, SMALL, config, seed=0, last_n=10, device="cpu")
+    # 2100 steps -> every 2nd step and the mean of every 2 updates.
+    assert np.array_equal(metrics["epsilon_step"], np.arange(1, 2101, 2))
+    np.testing.assert_allclose(metrics["epsilon"], 1.0 - 0.9 * (metrics["epsilon_step"] - 1) / 2100, atol=1e-9)
+    assert model._n_updates == 100 and len(metrics["loss"]) == 50
+    assert np.array_equal(metrics["loss_step"], np.arange(2002, 2101, 2))
 
 
 def test_collect_with_dqn_vectorised_envs():
-    config = DQNConfig(total_timesteps=200, learning_starts=40, output_stride=4, n_envs=2)
-    store, _, metrics = collect_with_dqn(STAND_IN, {"radius": 8}, config, seed=0, last_n=150, device="cpu")
-    assert len(store) == 150
+    config = DQNConfig(total_steps=300, learning_starts=280, n_envs=2)
+    store, _, metrics = collect_with_dqn(SMALL_ID, SMALL, config, seed=0, last_n=250, device="cpu")
+    assert len(store) == 250
     _check_store(store, n_envs=2)
-    assert metrics["num_timesteps"] == 200
+    assert metrics["num_timesteps"] == 300
 
 
 def test_collect_with_dqn_is_seeded():
-    config = DQNConfig(total_timesteps=120, learning_starts=30, output_stride=4)
-    runs = [collect_with_dqn(STAND_IN, None, config, seed=s, last_n=100, device="cpu") for s in (7, 7, 8)]
+    config = DQNConfig(total_steps=100, learning_starts=70)
+    runs = [collect_with_dqn(SMALL_ID, SMALL, config, seed=s, last_n=80, device="cpu") for s in (7, 7, 8)]
     (a, _, ma), (b, _, mb), (c, _, _) = runs
     for name in ("actions", "rewards", "terminated", "is_start", "labels"):
         assert np.array_equal(getattr(a, name), getattr(b, name))
     assert np.array_equal(a.observations["image"], b.observations["image"])
-    assert np.array_equal(ma["loss"], mb["loss"])
+    assert np.array_equal(ma["loss"], mb["loss"]) and len(ma["loss"]) == 30
     assert not np.array_equal(a.actions, c.actions)
 
 
 def test_collect_with_dqn_rejects_bad_last_n():
     with pytest.raises(ValueError, match="last_n"):
-        collect_with_dqn(STAND_IN, None, DQNConfig(total_timesteps=10), seed=0, last_n=0)
+        collect_with_dqn(SMALL_ID, SMALL, DQNConfig(total_steps=10), seed=0, last_n=0)

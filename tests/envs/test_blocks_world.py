@@ -397,3 +397,108 @@ def test_harder_tasks_need_more_steps(models):
         per_position = [101 - models[p, h].optimal_values()[models[p, h].start_states].mean() for p in range(4)]
         mean_steps[h] = np.mean(per_position)
     assert mean_steps[0] < mean_steps[2] and mean_steps[1] < mean_steps[2]
+
+
+# ---------------------------------------------------------------- lookup tables shared by envs
+def test_start_distribution_is_that_of_dropping_blocks():
+    """A start is one draw over the equally likely (drop order, positions) outcomes that are not
+    goals: the same distribution as dropping the blocks one by one and re-drawing goals
+    (brute force over the 3! * 4**3 outcomes)."""
+    from scipy.stats import chisquare
+
+    task = (1, 0)
+    model = blocks_world_exact_model(*task)
+    probs = np.zeros(model.num_states)
+    for order in itertools.permutations(range(3)):
+        for positions in itertools.product(range(4), repeat=3):
+            stacks = [[] for _ in range(4)]
+            for block, p in zip(order, positions):
+                stacks[p].append(block)
+            obs = blocks_world_features(stacks, 3)
+            if focus_of(obs) != task:
+                probs[model.state_index(obs)] += 1
+    probs /= probs.sum()
+    env = BlocksWorldEnv(*task)
+    env.reset(seed=0)
+    draws = 20_000
+    observations = np.stack([env.reset()[0] for _ in range(draws)])
+    counts = np.bincount(model.state_indices(observations), minlength=model.num_states)
+    possible = probs > 0
+    assert counts[~possible].sum() == 0
+    assert chisquare(counts[possible], probs[possible] * draws).pvalue > 1e-3
+
+
+def test_large_world_follows_the_rules():
+    """5 blocks on 4 positions: 5! * 4**5 drop outcomes, more than the start table holds, and
+    tables fill as configurations are met; moves still follow the rules."""
+    env = BlocksWorldEnv(goal_position=3, goal_height=4, num_blocks=5, num_positions=4, max_steps=40)
+    env.action_space.seed(0)
+    for seed in range(15):
+        obs, _ = env.reset(seed=seed)
+        assert focus_of(obs, 4, 5) != (3, 4)
+        assert sorted(b for s in env.stacks for b in s) == [0, 1, 2, 3, 4]
+        for _ in range(40):
+            expected = [list(s) for s in env.stacks]
+            mask = env.successful_action_mask()
+            action = int(env.action_space.sample())
+            src, dst = divmod(action, 4)
+            moves = src != dst and len(expected[src]) > 0
+            if moves:
+                expected[dst].append(expected[src].pop())
+            obs, reward, terminated, truncated, _ = env.step(action)
+            assert mask[action] == moves
+            assert [list(s) for s in env.stacks] == expected
+            np.testing.assert_array_equal(obs, blocks_world_features(env.stacks, 5))
+            assert terminated == (focus_of(obs, 4, 5) == (3, 4))
+            assert reward == (100.0 if terminated else -1.0)
+            if terminated or truncated:
+                break
+
+
+def test_observations_are_fresh_and_masks_read_only():
+    """Observations come from tables shared by every env of a world: each one returned must be
+    a new writeable array, so that modifying it changes nothing else."""
+    state, colors = [[1, 0], [2], [], []], [0, 1, 0]
+    expected = blocks_world_features(state, 3, colors, 2)
+    env, other = BlocksWorldEnv(num_distractor_colors=2), BlocksWorldEnv(num_distractor_colors=2)
+    obs0, _ = env.reset(options={"state": state, "colors": colors})
+    obs0[:] = 0.5
+    obs1, *_ = env.step(0)  # a no-op: the same state again
+    ref, _ = other.reset(options={"state": state, "colors": colors})
+    np.testing.assert_array_equal(obs1, expected)
+    np.testing.assert_array_equal(ref, expected)
+    assert not np.shares_memory(obs1, ref)
+    mask = env.successful_action_mask()
+    with pytest.raises(ValueError):
+        mask[0] = True
+
+
+def test_envs_with_different_colour_counts_do_not_mix():
+    stacks, colors = [[1, 0], [2], [], []], [1, 1, 0]
+    envs = {c: BlocksWorldEnv(goal_position=3, num_distractor_colors=c) for c in (3, 2, 0, 3, 2)}
+    for _ in range(2):
+        for c, env in envs.items():
+            options = {"state": stacks, "colors": colors} if c else {"state": stacks}
+            obs, _ = env.reset(options=options)
+            np.testing.assert_array_equal(obs, blocks_world_features(stacks, 3, colors if c else None, c))
+            obs, *_ = env.step(1 * 4 + 2)
+            moved = [[1, 0], [], [2], []]
+            np.testing.assert_array_equal(obs, blocks_world_features(moved, 3, colors if c else None, c))
+            assert obs in env.observation_space
+
+
+def test_copies_and_pickles_step_alike():
+    import copy
+    import pickle
+
+    env = gym.make("opi/BlocksWorld-v0", num_distractor_colors=2, failure_probability=0.3)
+    env.reset(seed=3)
+    twins = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    for action in range(16):
+        obs, reward, terminated, truncated, _ = env.step(action)
+        for twin in twins:
+            t_obs, t_reward, t_terminated, t_truncated, _ = twin.step(action)
+            np.testing.assert_array_equal(t_obs, obs)
+            assert (t_reward, t_terminated, t_truncated) == (reward, terminated, truncated)
+        if terminated or truncated:
+            break

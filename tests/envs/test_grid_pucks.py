@@ -327,3 +327,80 @@ def test_minimal_quotient_sizes(model2, model3):
     assert _coarsest_partition(model2) == (3, 3, 4)
     num_states, _, abstract_actions = _coarsest_partition(model3)
     assert (num_states, abstract_actions) == (5, 9)
+
+
+# ---------------------------------------------------------------- lookup tables shared by envs
+def test_start_is_uniform_over_placements(model2):
+    """A start is one draw over the C(16, 2) = 120 placements of the pucks on distinct cells."""
+    from scipy.stats import chisquare
+
+    env = GridPucksEnv()
+    env.reset(seed=0)
+    draws = 12_000
+    observations = np.stack([env.reset()[0] for _ in range(draws)])
+    counts = np.bincount(model2.state_indices(observations), minlength=model2.num_states)
+    starts = model2.start_states
+    assert counts.sum() == counts[starts].sum() == draws
+    assert np.all(counts[starts] > 0)
+    assert chisquare(counts[starts]).pvalue > 1e-3
+
+
+def test_large_grid_follows_the_rules():
+    """8 pucks on 5x5 cells: C(25, 8) starts, more than the start table holds, and tables fill
+    as states are met; picks and places still follow the rules."""
+    env = GridPucksEnv(num_cells=5, num_pucks=8, max_steps=30)
+    env.action_space.seed(0)
+    for seed in range(15):
+        obs, _ = env.reset(seed=seed)
+        assert obs[-1] == 0 and set(np.unique(obs[:-1])) == {0, 1} and obs[:-1].sum() == 8
+        for _ in range(30):
+            before, expected = obs.copy(), obs.copy()
+            mask = env.successful_action_mask()
+            action = int(env.action_space.sample())
+            if expected[-1] == 1:
+                expected[action] += 1
+                expected[-1] = 0
+            elif expected[action] > 0:
+                expected[action] -= 1
+                expected[-1] = 1
+            obs, reward, terminated, truncated, _ = env.step(action)
+            np.testing.assert_array_equal(obs, expected)
+            assert mask[action] == (not np.array_equal(expected, before))
+            assert terminated == (obs[:-1].max() == 8)
+            assert reward == (10.0 if terminated else 0.0)
+            if terminated or truncated:
+                break
+
+
+def test_observations_are_fresh_and_masks_read_only():
+    """Observations come from tables shared by every env of a grid: each one returned must be a
+    new writeable array, so that modifying it changes nothing else."""
+    start = state({0: 1, 5: 1})
+    env, other = GridPucksEnv(), GridPucksEnv()
+    obs0, _ = env.reset(options={"state": start})
+    obs0[:] = 7
+    obs1, *_ = env.step(3)  # pick from an empty cell: the same state again
+    ref, _ = other.reset(options={"state": start})
+    np.testing.assert_array_equal(obs1, start)
+    np.testing.assert_array_equal(ref, start)
+    assert not np.shares_memory(obs1, ref)
+    mask = env.successful_action_mask()
+    with pytest.raises(ValueError):
+        mask[0] = False
+
+
+def test_copies_and_pickles_step_alike():
+    import copy
+    import pickle
+
+    env = gym.make("opi/GridPucks-v0", num_pucks=3)
+    env.reset(seed=4)
+    twins = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    for action in [0, 1, 2, 3, 5, 8, 13, 0, 2]:
+        obs, reward, terminated, truncated, _ = env.step(action)
+        for twin in twins:
+            t_obs, t_reward, t_terminated, t_truncated, _ = twin.step(action)
+            np.testing.assert_array_equal(t_obs, obs)
+            assert (t_reward, t_terminated, t_truncated) == (reward, terminated, truncated)
+        if terminated or truncated:
+            break

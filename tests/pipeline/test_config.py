@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from omegaconf import OmegaConf, open_dict
 
 import opi_runner.pipeline  # noqa: F401  (schema and resolvers)
 from opi_runner.pipeline.job import load_config
@@ -80,3 +80,20 @@ def test_out_of_range_values_name_their_key(override: str, key: str) -> None:
 def test_blocks_world_task_reaches_env_kwargs() -> None:
     cfg = compose_run("env.goal_position=3", "env.goal_height=2")
     assert cfg.env.kwargs["goal_position"] == 3 and cfg.env.kwargs["goal_height"] == 2
+
+
+TEMPLATES = sorted(p.stem for p in (CONF.parent / "multirun_templates" / "sweep").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", TEMPLATES)
+def test_multirun_templates_compose(name: str, monkeypatch) -> None:
+    monkeypatch.setenv("OPI_PROJECT_ROOT", str(CONF.parent))
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"+sweep={name}", "scale=smoke"], return_hydra_config=True)
+    params = cfg.hydra.sweeper.params
+    assert len(params) >= 2
+    for key in params:
+        assert OmegaConf.select(cfg, key) is not None, key  # every swept key exists in the schema
+    with open_dict(cfg):
+        del cfg["hydra"]
+    load_config(cfg)

@@ -223,7 +223,8 @@ class DRNBlockClassifier(StateActionClassifier):
     """State-action block classifier for the pucks world, a DRN over the depth image.
 
     States are dicts ``{"image": (n, 1, S, S) float32, "hand": (n,) int64}``; action ``a``
-    is the pixel ``divmod(a, S)``. A fresh network is built on every ``fit``.
+    is the pixel ``divmod(a, S)``. A fresh network is built on every ``fit``; on a CPU the
+    same seed gives the same model (CUDA convolution kernels need not be deterministic).
 
     :param filters: filter cap of the network (paper 32; 16 is as accurate and faster).
     :param steps: training steps per ``fit`` (paper 1500).

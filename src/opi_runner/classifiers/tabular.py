@@ -19,6 +19,21 @@ from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.spaces_util import Observations, obs_len, obs_rows
 
 
+def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of a 2-D array and the index of each row's distinct row (``lexsort``:
+    much faster than ``np.unique(axis=0)`` on small batches of short rows)."""
+    n = len(rows)
+    if n == 0:
+        return rows, np.zeros(0, dtype=np.int64)
+    order = np.lexsort(rows.T[::-1])
+    sorted_rows = rows[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return sorted_rows[new], inverse
+
+
 class TabularBlockClassifier(StateActionClassifier):
     """A scikit-learn classifier over ``[state features, one-hot action]`` rows.
 
@@ -102,7 +117,7 @@ class TabularBlockClassifier(StateActionClassifier):
         self._model.fit(x, labels)
         self._columns = np.asarray(self._model.classes_, dtype=np.int64)
         self._num_blocks = int(num_blocks)
-        accuracy = float(np.mean(self._columns[self._model.predict_proba(x).argmax(axis=1)] == labels))
+        accuracy = float(np.mean(self._columns[self._raw_proba(x).argmax(axis=1)] == labels))
         return {"accuracy": accuracy}
 
     def _proba_rows(self, x: np.ndarray) -> np.ndarray:
@@ -111,23 +126,32 @@ class TabularBlockClassifier(StateActionClassifier):
         proba = np.zeros((len(x), self._num_blocks), dtype=np.float64)
         if len(x):
             # classes_ holds only the blocks seen in training; scatter them to their ids.
-            proba[:, self._columns] = self._model.predict_proba(x)
+            proba[:, self._columns] = self._raw_proba(x)
         return proba
+
+    def _raw_proba(self, x: np.ndarray) -> np.ndarray:
+        """The estimator's ``predict_proba`` (columns in ``classes_`` order)."""
+        return self._model.predict_proba(x)
 
     def predict_proba(self, states: Observations, actions: np.ndarray) -> np.ndarray:
         return self._proba_rows(self.pair_features(states, actions))
 
     def predict_all_actions(self, states: Observations) -> tuple[np.ndarray, np.ndarray]:
         n, a = obs_len(states), self._num_actions
-        features = self.state_features(states)
-        # Row i * A + j is (state i, action j): all n * A pairs in one call.
+        # Tabular datasets repeat states a lot: score each distinct state once.
+        distinct, inverse = _unique_rows(self.state_features(states))
+        m = len(distinct)
+        # Row i * A + j is (state i, action j): all m * A pairs in one call.
         x = np.concatenate(
-            [np.repeat(features, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (n, 1))], axis=1
+            [np.repeat(distinct, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (m, 1))], axis=1
         )
         proba = self._proba_rows(x)
         blocks = proba.argmax(axis=1)
         confidence = proba[np.arange(len(x)), blocks]
-        return blocks.astype(np.int64).reshape(n, a), confidence.astype(np.float32).reshape(n, a)
+        return (
+            blocks.astype(np.int64).reshape(m, a)[inverse],
+            confidence.astype(np.float32).reshape(m, a)[inverse],
+        )
 
     def sklearn_model(self) -> Any:
         """The fitted scikit-learn estimator (for benchmarks and inspection)."""
@@ -140,6 +164,11 @@ class DecisionTreeBlockClassifier(TabularBlockClassifier):
 
     def _make_model(self, seed: int) -> ClassifierMixin:
         return DecisionTreeClassifier(random_state=int(seed) % 2**32)
+
+    def _raw_proba(self, x: np.ndarray) -> np.ndarray:
+        # Our features are already float32 rows: skipping sklearn's input validation makes a
+        # one-state call (acting) several times cheaper.
+        return self._model.predict_proba(np.ascontiguousarray(x, dtype=np.float32), check_input=False)
 
 
 class NearestNeighbourBlockClassifier(TabularBlockClassifier):

@@ -28,13 +28,15 @@ from opi_runner.dqn.policy import ConvLayers, FCNDQNPolicy, conv_layers_with_out
 from opi_runner.experience import TransitionStore
 
 _OPTIMIZERS = ("momentum", "adam")
+# Loss and epsilon series are thinned to about this many points (MLflow logs each one).
+_SERIES_POINTS = 1000
 
 
 @dataclass(frozen=True)
 class DQNConfig:
     """Hyperparameters of the DQN collection; defaults are the paper's (SPEC 2).
 
-    :param total_timesteps: env steps to train for (2-puck stacking: 40 000; 3 pucks,
+    :param total_steps: env steps to train for (2-puck stacking: 40 000; 3 pucks,
         component and stairs: 800 000).
     :param buffer_size: replay buffer capacity.
     :param learning_starts: env steps of uniform random actions before the first update.
@@ -50,18 +52,19 @@ class DQNConfig:
     :param exploration_initial_eps: epsilon at the start.
     :param exploration_final_eps: epsilon after ``exploration_steps``.
     :param exploration_steps: env steps over which epsilon is annealed linearly (independent
-        of ``total_timesteps``: the rate per step stays the same when the budget changes).
+        of ``total_steps``: the rate per step stays the same when the budget changes).
     :param max_grad_norm: gradient norm clipping (SB3's default; the paper does not say).
-    :param output_stride: image pixels per Q-map cell, see
-        :func:`~opi_runner.dqn.policy.conv_layers_with_output_stride`: 8 is the paper's
-        network; 4 is the finer one a 56x56 image needs (SPEC 8).
+    :param second_stride: stride of the second convolution: 2 is the paper's network (Q-maps
+        at 1/8 of the image), 1 the finer one (1/4) that a 56x56 image needs so that every
+        puck has a greedy action (SPEC 8); see
+        :func:`~opi_runner.dqn.policy.conv_layers_with_output_stride`.
     :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
         vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
         per transition, and one epsilon draw decides for all envs of a step; the target
         interval, ``learning_starts`` and the epsilon schedule stay in transitions.
     """
 
-    total_timesteps: int = 40_000
+    total_steps: int = 40_000
     buffer_size: int = 10_000
     learning_starts: int = 60
     batch_size: int = 32
@@ -76,12 +79,12 @@ class DQNConfig:
     exploration_final_eps: float = 0.1
     exploration_steps: int = 40_000
     max_grad_norm: float = 10.0
-    output_stride: int = 8
+    second_stride: int = 2
     n_envs: int = 1
 
     def __post_init__(self) -> None:
         positive = {
-            "total_timesteps": self.total_timesteps,
+            "total_steps": self.total_steps,
             "buffer_size": self.buffer_size,
             "batch_size": self.batch_size,
             "target_update_interval": self.target_update_interval,
@@ -108,12 +111,13 @@ class DQNConfig:
                 raise ValueError(f"DQNConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not self.max_grad_norm > 0.0:
             raise ValueError(f"DQNConfig.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
-        conv_layers_with_output_stride(self.output_stride)  # raises ValueError naming the range
+        if self.second_stride not in (1, 2):
+            raise ValueError(f"DQNConfig.second_stride must be 1 or 2, got {self.second_stride!r}")
 
     @property
     def conv_layers(self) -> ConvLayers:
-        """The Q-network's (filters, kernel, stride) layers for ``output_stride``."""
-        return conv_layers_with_output_stride(self.output_stride)
+        """The Q-network's (filters, kernel, stride) layers for ``second_stride``."""
+        return conv_layers_with_output_stride(4 * self.second_stride)
 
     def policy_kwargs(self) -> dict[str, Any]:
         """``policy_kwargs`` for ``DQN(FCNDQNPolicy, ...)``: network layers and optimizer."""
@@ -145,7 +149,7 @@ def make_dqn(env: Any, config: DQNConfig, seed: int | None = None, device: str =
         gradient_steps=config.gradient_steps,
         target_update_interval=config.target_update_interval,
         # SB3 anneals over a fraction of learn()'s budget; above 1 it simply stops part-way.
-        exploration_fraction=config.exploration_steps / config.total_timesteps,
+        exploration_fraction=config.exploration_steps / config.total_steps,
         exploration_initial_eps=config.exploration_initial_eps,
         exploration_final_eps=config.exploration_final_eps,
         max_grad_norm=config.max_grad_norm,
@@ -176,21 +180,26 @@ class _Recorder(BaseCallback):
     Transitions are kept in a ring of observations; a next observation is the following
     observation of the same env, or the terminal observation SB3 puts in ``info`` when the
     episode ended there (the VecEnv has already reset). So the ring stores each image once.
+    Epsilon is sampled every ``every`` vectorised steps and the loss averaged over blocks of
+    ``every`` updates, so the series stay short for long runs; episodes are all kept.
     """
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, every: int) -> None:
         super().__init__()
         self.capacity = capacity
+        self.every = every
         self.count = 0
         self.ring: dict[str, np.ndarray] | None = None
         self.terminal: dict[int, dict[str, np.ndarray]] = {}
-        self.episode_end_step: list[int] = []
+        self.episode_step: list[int] = []
         self.episode_reward: list[float] = []
         self.episode_length: list[int] = []
         self.episode_success: list[bool] = []
         self.loss_step: list[int] = []
         self.loss: list[float] = []
+        self.epsilon_step: list[int] = []
         self.epsilon: list[float] = []
+        self._pending_loss: list[float] = []
         self._updates_seen = 0
 
     def _init_callback(self) -> None:
@@ -216,21 +225,26 @@ class _Recorder(BaseCallback):
         self._read_loss()
 
     def _on_training_end(self) -> None:
-        self._read_loss()
+        self._read_loss(flush=True)
 
-    def _read_loss(self) -> None:
+    def _read_loss(self, flush: bool = False) -> None:
         # DQN.train() logs the mean loss of its gradient steps; it runs between rollouts.
         if self.model._n_updates > self._updates_seen:
             self._updates_seen = self.model._n_updates
+            self._pending_loss.append(float(self.model.logger.name_to_value["train/loss"]))
+        if self._pending_loss and (flush or len(self._pending_loss) >= self.every):
             self.loss_step.append(self.model.num_timesteps)
-            self.loss.append(float(self.model.logger.name_to_value["train/loss"]))
+            self.loss.append(float(np.mean(self._pending_loss)))
+            self._pending_loss = []
 
     def _on_step(self) -> bool:
         assert self.ring is not None
         new_obs, infos = self.locals["new_obs"], self.locals["infos"]
         actions, rewards, dones = self.locals["actions"], self.locals["rewards"], self.locals["dones"]
-        # exploration_rate is updated after this callback: it is the epsilon of this step.
-        self.epsilon.append(float(self.model.exploration_rate))
+        if (self.n_calls - 1) % self.every == 0:
+            # SB3 moves the schedule on after this callback: this is the epsilon of this step.
+            self.epsilon_step.append(self.num_timesteps)
+            self.epsilon.append(float(self.model.exploration_schedule(self.model._current_progress_remaining)))
         for i in range(self.n_envs):
             slot = self.count % self.capacity
             self.terminal.pop(self.count - self.capacity, None)
@@ -250,7 +264,7 @@ class _Recorder(BaseCallback):
                 final = info["terminal_observation"]
                 self.terminal[self.count] = {key: np.array(final[key], copy=True) for key in self.current}
                 episode = info.get("episode", {})
-                self.episode_end_step.append(self.num_timesteps - self.n_envs + i + 1)
+                self.episode_step.append(self.num_timesteps - self.n_envs + i + 1)
                 self.episode_reward.append(float(episode.get("r", np.nan)))
                 self.episode_length.append(int(episode.get("l", -1)))
                 self.episode_success.append(bool(self.ring["terminated"][slot]))
@@ -301,7 +315,7 @@ def collect_with_dqn(
     progress: bool = False,
     callback: BaseCallback | None = None,
 ) -> tuple[TransitionStore, DQN, dict[str, Any]]:
-    """Train the paper's DQN for ``config.total_timesteps`` and return its last transitions.
+    """Train the paper's DQN for ``config.total_steps`` and return its last transitions.
 
     Every env step is recorded as it happens (observation, action, reward, next observation
     with SB3's auto-reset undone, terminated, truncated, is_start, ``info["action_label"]``);
@@ -317,11 +331,14 @@ def collect_with_dqn(
     :param device: torch device for the networks.
     :param progress: show SB3's progress bar.
     :param callback: an extra SB3 callback, called after the recorder at every step.
-    :return: ``(store, model, metrics)``. ``metrics`` holds numpy arrays:
-        ``episode_end_step`` (env steps done when each episode ended), ``episode_reward``,
-        ``episode_length``, ``episode_success`` (terminated at the goal); ``loss_step`` and
-        ``loss`` (mean Huber loss of each update); ``epsilon`` (of each vectorised step);
-        and the scalars ``num_timesteps``, ``wall_seconds``, ``steps_per_second``.
+    :return: ``(store, model, metrics)``. ``metrics`` holds numpy arrays, each series with
+        the env steps it belongs to: ``step`` (env steps done when each episode ended) with
+        ``episode_reward``, ``episode_length`` and ``episode_success`` (terminated at the
+        goal), one entry per episode; ``loss_step`` with ``loss``, the mean Huber loss of
+        blocks of updates; ``epsilon_step`` with ``epsilon``, the schedule's value. The loss
+        and epsilon series have about 1 000 points at most (every update and every step for
+        runs up to 1 000 steps). Also the scalars ``num_timesteps``, ``wall_seconds`` and
+        ``steps_per_second``.
     :raises ValueError: ``last_n < 1``, or spaces the policy cannot handle.
     """
     if int(last_n) != last_n or last_n < 1:
@@ -329,11 +346,11 @@ def collect_with_dqn(
     env_kwargs = dict(env_kwargs or {})
     vec_env = make_vec_env(env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs, wrapper_class=_StepFlags)
     model = make_dqn(vec_env, config, seed=seed, device=device)
-    steps = -(-config.total_timesteps // config.n_envs) * config.n_envs
-    recorder = _Recorder(capacity=min(int(last_n), steps))
+    steps = -(-config.total_steps // config.n_envs) * config.n_envs
+    recorder = _Recorder(capacity=min(int(last_n), steps), every=max(1, steps // config.n_envs // _SERIES_POINTS))
     callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
     start = time.perf_counter()
-    model.learn(total_timesteps=config.total_timesteps, callback=CallbackList(callbacks), log_interval=None, progress_bar=progress)  # type: ignore[arg-type]
+    model.learn(total_timesteps=config.total_steps, callback=CallbackList(callbacks), log_interval=None, progress_bar=progress)  # type: ignore[arg-type]
     wall = time.perf_counter() - start
 
     store = recorder.store()
@@ -347,12 +364,13 @@ def collect_with_dqn(
         "config": json.loads(json.dumps(asdict(config), default=str)),
     }
     metrics: dict[str, Any] = {
-        "episode_end_step": np.asarray(recorder.episode_end_step, dtype=np.int64),
+        "step": np.asarray(recorder.episode_step, dtype=np.int64),
         "episode_reward": np.asarray(recorder.episode_reward, dtype=np.float64),
         "episode_length": np.asarray(recorder.episode_length, dtype=np.int64),
         "episode_success": np.asarray(recorder.episode_success, dtype=bool),
         "loss_step": np.asarray(recorder.loss_step, dtype=np.int64),
         "loss": np.asarray(recorder.loss, dtype=np.float64),
+        "epsilon_step": np.asarray(recorder.epsilon_step, dtype=np.int64),
         "epsilon": np.asarray(recorder.epsilon, dtype=np.float64),
         "num_timesteps": int(model.num_timesteps),
         "wall_seconds": wall,

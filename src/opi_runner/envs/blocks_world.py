@@ -32,7 +32,10 @@ put on it): 6, 3 or 1 of them. The exact model therefore has 56, 59 or 60 states
 from __future__ import annotations
 
 import colorsys
+import functools
 import itertools
+import math
+import threading
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -152,6 +155,124 @@ def _parse_stacks(state: Any, num_blocks: int, num_positions: int) -> Stacks:
     return stacks
 
 
+# A start (or a colour assignment) is one draw from a table of all equally likely outcomes
+# when there are at most this many; beyond, it is drawn block by block as the rules say.
+_MAX_DRAW_TABLE = 20_000
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+class _World:
+    """The labelled configurations of one ``(num_blocks, num_positions)`` world met so far, and their moves.
+
+    One instance per world size is shared by every env of that size (:func:`_world`), so that
+    stepping is table lookups: a configuration gets an index, its features and its focus cell
+    when first met, and its row of next configurations (and its successful-action mask) when
+    first left. Tables grow lazily because the number of configurations, ``num_blocks! *
+    C(num_blocks + num_positions - 1, num_positions - 1)``, explodes with the parameters; for
+    the paper's world (120 labelled configurations) they are complete after the first reset.
+    Nothing in a table depends on the goal, so every task of a world shares it.
+    """
+
+    def __init__(self, num_blocks: int, num_positions: int) -> None:
+        self.num_blocks = num_blocks
+        self.num_positions = num_positions
+        self.configs: list[Stacks] = []
+        self.index: dict[Stacks, int] = {}
+        self.focus: list[int] = []  # focus_position * num_blocks + focus_height
+        self.features: list[np.ndarray] = []  # read-only features without colours
+        self.next: list[list[int] | None] = []
+        self.masks: list[np.ndarray | None] = []
+        self._observations: dict[tuple[int, tuple[int, ...]], dict[int, np.ndarray]] = {}
+        self._starts: dict[int, list[int] | None] = {}
+        self._lock = threading.RLock()  # growth only; lookups of complete entries need none
+
+    def __reduce__(self) -> tuple:
+        # Copies and pickles resolve to the shared table of the receiving process.
+        return _world, (self.num_blocks, self.num_positions)
+
+    def add(self, stacks: Stacks) -> int:
+        """Index of a configuration, registering it when new."""
+        s = self.index.get(stacks)
+        if s is not None:
+            return s
+        with self._lock:
+            s = self.index.get(stacks)
+            if s is None:
+                p, h = _focus_at(stacks)
+                self.configs.append(stacks)
+                self.focus.append(p * self.num_blocks + h)
+                self.features.append(_read_only(blocks_world_features(stacks, self.num_blocks)))
+                self.next.append(None)
+                self.masks.append(None)
+                s = len(self.configs) - 1
+                self.index[stacks] = s  # last: a reader that finds the index finds the rest
+            return s
+
+    def expand(self, s: int) -> list[int]:
+        """The next configuration of every action from configuration ``s``."""
+        with self._lock:
+            row = self.next[s]
+            if row is None:
+                stacks, P, N = self.configs[s], self.num_positions, self.num_blocks
+                row = [self.add(_move(stacks, a, P, N)) for a in range(P * P)]
+                self.masks[s] = _read_only(np.array([nxt != s for nxt in row]))
+                self.next[s] = row
+            return row
+
+    def mask(self, s: int) -> np.ndarray:
+        """Read-only ``(num_positions**2,)`` bool: the actions that change configuration ``s``."""
+        mask = self.masks[s]
+        if mask is None:
+            self.expand(s)
+            mask = self.masks[s]
+        return mask
+
+    def observations(self, num_colors: int, colors: tuple[int, ...] = ()) -> dict[int, np.ndarray]:
+        """The read-only observations met so far under one colour assignment, by configuration."""
+        table = self._observations.get((num_colors, colors))
+        if table is None:
+            with self._lock:
+                table = self._observations.setdefault((num_colors, colors), {})
+        return table
+
+    def starts(self, goal_focus: int) -> list[int] | None:
+        """Start configurations for a goal (as a focus code), one per equally likely
+        (drop order, positions) outcome that is not a goal; None for too many outcomes."""
+        with self._lock:
+            if goal_focus not in self._starts:
+                N, P = self.num_blocks, self.num_positions
+                table: list[int] | None = None
+                if math.factorial(N) * P**N <= _MAX_DRAW_TABLE:
+                    table = []
+                    for order in itertools.permutations(range(N)):
+                        for positions in itertools.product(range(P), repeat=N):
+                            stacks: list[tuple[int, ...]] = [() for _ in range(P)]
+                            for block, p in zip(order, positions):
+                                stacks[p] = stacks[p] + (block,)
+                            s = self.add(tuple(stacks))
+                            if self.focus[s] != goal_focus:
+                                table.append(s)
+                self._starts[goal_focus] = table
+            return self._starts[goal_focus]
+
+
+@functools.lru_cache(maxsize=None)
+def _color_assignments(num_colors: int, num_blocks: int) -> list[tuple[int, ...]] | None:
+    """Every colour assignment (one colour per block), so that one draw picks one; None for too many."""
+    if num_colors**num_blocks > _MAX_DRAW_TABLE:
+        return None
+    return list(itertools.product(range(num_colors), repeat=num_blocks))
+
+
+@functools.lru_cache(maxsize=None)
+def _world(num_blocks: int, num_positions: int) -> _World:
+    return _World(num_blocks, num_positions)
+
+
 class BlocksWorldEnv(gym.Env):
     """Move the focus block (block 0) to a goal position and height (Section 5.2 of the paper).
 
@@ -171,7 +292,9 @@ class BlocksWorldEnv(gym.Env):
     Start: every block, in a uniformly random order, is dropped on a uniformly random
     position. Unlike the reference, a start that already meets the goal is re-drawn. The
     drop order is random so that every non-goal configuration can be a start state (SPEC
-    1.3 does not fix it).
+    1.3 does not fix it). For small worlds (at most 20 000 (order, positions) outcomes, the
+    paper's has 384) one draw picks one of the equally likely non-goal outcomes, which is
+    the same distribution.
 
     ``reset(options=...)`` can start from a given state instead, for evaluation from every
     start state: ``{"state": stacks}``, one bottom-to-top list of block ids per position
@@ -182,6 +305,10 @@ class BlocksWorldEnv(gym.Env):
     refused with ValueError.
 
     ``info`` of a step: ``{"is_success": bool}``, whether the step reached the goal.
+
+    Steps are lookups in tables shared by every env of the same world size and filled on
+    first use; each observation returned is a fresh copy of a cached one (Gymnasium's
+    ``check_env`` requires calls not to share observation objects).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -213,43 +340,61 @@ class BlocksWorldEnv(gym.Env):
         self.num_features = feature_size(self.num_blocks, self.num_positions, self.num_distractor_colors)
         self.observation_space = spaces.Box(0.0, 1.0, (self.num_features,), np.float32)
         self.action_space = spaces.Discrete(self.num_positions**2)
-        self._stacks: Stacks = tuple(() for _ in range(self.num_positions))
-        self._colors: np.ndarray | None = None
+        self._num_actions = self.num_positions**2
+        self._world = _world(self.num_blocks, self.num_positions)
+        self._goal_focus = self.goal_position * self.num_blocks + self.goal_height
+        self._fails = self.failure_probability > 0
+        self._state = self._world.add(self._empty_start())
+        self._colors: tuple[int, ...] | None = None
+        self._bind_tables()
         self._elapsed = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        options = options or {}
         colors = None
-        if "observation" in options:
-            stacks, colors = self._decode(options["observation"])
-        elif "state" in options:
-            stacks = _parse_stacks(options["state"], self.num_blocks, self.num_positions)
-            if options.get("colors") is not None:
-                colors = self._parse_colors(options["colors"])
+        if options and ("observation" in options or "state" in options):
+            if "observation" in options:
+                stacks, colors = self._decode(options["observation"])
+            else:
+                stacks = _parse_stacks(options["state"], self.num_blocks, self.num_positions)
+                if options.get("colors") is not None:
+                    colors = self._parse_colors(options["colors"])
+            if _focus_at(stacks) == (self.goal_position, self.goal_height):
+                raise ValueError(
+                    f"options: the given state already meets the goal (the episode would be over): {options!r}"
+                )
+            state = self._world.add(stacks)
         else:
-            stacks = self._random_start()
-        if self._is_goal(stacks):
-            raise ValueError(f"options: the given state already meets the goal (the episode would be over): {options!r}")
-        if self.num_distractor_colors > 0 and colors is None:
-            colors = self.np_random.integers(self.num_distractor_colors, size=self.num_blocks)
-        self._stacks, self._colors = stacks, colors
+            state = self._random_start()
+        if self.num_distractor_colors > 0:
+            if colors is None:
+                colors = self._random_colors()
+            self._observations = self._world.observations(self.num_distractor_colors, colors)
+        self._state, self._colors = state, colors
         self._elapsed = 0
-        return self._obs(), {}
+        obs = self._observations.get(state)
+        if obs is None:
+            obs = self._observation(state)
+        return obs.copy(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
+        if action.__class__ is not int or not 0 <= action < self._num_actions:
+            action = self._action_index(action)
+        state = self._state
         # Draw only when failures are on, so that p = 0 leaves the random stream untouched.
-        failed = self.failure_probability > 0 and self.np_random.random() < self.failure_probability
-        if not failed:
-            self._stacks = _move(self._stacks, int(action), self.num_positions, self.num_blocks)
+        if not (self._fails and self.np_random.random() < self.failure_probability):
+            row = self._next[state]
+            if row is None:
+                row = self._world.expand(state)
+            state = self._state = row[action]
         self._elapsed += 1
-        terminated = self._is_goal(self._stacks)
+        terminated = self._focus[state] == self._goal_focus
+        obs = self._observations.get(state)
+        if obs is None:
+            obs = self._observation(state)
         reward = GOAL_REWARD if terminated else STEP_REWARD
-        truncated = self._elapsed >= self.max_steps
-        return self._obs(), reward, terminated, truncated, {"is_success": terminated}
+        return obs.copy(), reward, terminated, self._elapsed >= self.max_steps, {"is_success": terminated}
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -260,14 +405,14 @@ class BlocksWorldEnv(gym.Env):
     @property
     def stacks(self) -> Stacks:
         """The current configuration: one bottom-to-top tuple of block ids per position."""
-        return self._stacks
+        return self._world.configs[self._state]
 
     def successful_action_mask(self) -> np.ndarray:
-        """``(num_positions**2,)`` bool: the moves that change the configuration (ignoring failures)."""
-        mask = np.zeros(self.action_space.n, dtype=bool)
-        for action in range(self.action_space.n):
-            mask[action] = _move(self._stacks, action, self.num_positions, self.num_blocks) != self._stacks
-        return mask
+        """``(num_positions**2,)`` bool: the moves that change the configuration (ignoring failures).
+
+        The array is a shared read-only table row: copy it before modifying it.
+        """
+        return self._world.mask(self._state)
 
     def exact_model(self) -> ExactModel:
         """The exact model of this env's task (see :func:`blocks_world_exact_model`)."""
@@ -280,22 +425,72 @@ class BlocksWorldEnv(gym.Env):
             failure_probability=self.failure_probability,
         )
 
-    def _is_goal(self, stacks: Stacks) -> bool:
-        return _focus_at(stacks) == (self.goal_position, self.goal_height)
+    # The world's growing tables, bound to the env so that a step does no attribute chasing.
+    # Copies and pickles leave them out and bind those of the shared world again.
+    _TABLE_VIEWS = ("_next", "_focus", "_starts", "_color_assignments", "_observations")
 
-    def _random_start(self) -> Stacks:
+    def _bind_tables(self) -> None:
+        self._next = self._world.next
+        self._focus = self._world.focus
+        self._starts = self._world.starts(self._goal_focus)
+        self._color_assignments = (
+            _color_assignments(self.num_distractor_colors, self.num_blocks) if self.num_distractor_colors > 0 else None
+        )
+        if self._colors is None:
+            self._observations = self._world.observations(0)
+        else:
+            self._observations = self._world.observations(self.num_distractor_colors, self._colors)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for name in self._TABLE_VIEWS:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_tables()
+
+    def _empty_start(self) -> Stacks:
+        # A placeholder state until the first reset: every block on position 0.
+        return (tuple(range(self.num_blocks)),) + tuple(() for _ in range(self.num_positions - 1))
+
+    def _action_index(self, action: Any) -> int:
+        """``action`` as an int, or ValueError (the slow path of :meth:`step`)."""
+        if isinstance(action, np.integer) and 0 <= action < self._num_actions:
+            return int(action)
+        if self.action_space.contains(action):
+            return int(action)
+        raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
+
+    def _random_start(self) -> int:
+        if self._starts is not None:
+            return self._starts[self.np_random.integers(len(self._starts))]
         while True:
             stacks: list[tuple[int, ...]] = [() for _ in range(self.num_positions)]
             for block in self.np_random.permutation(self.num_blocks):
                 p = int(self.np_random.integers(self.num_positions))
                 stacks[p] = stacks[p] + (int(block),)
-            if not self._is_goal(tuple(stacks)):
-                return tuple(stacks)
+            state = self._world.add(tuple(stacks))
+            if self._focus[state] != self._goal_focus:
+                return state
 
-    def _obs(self) -> np.ndarray:
-        return blocks_world_features(self._stacks, self.num_blocks, self._colors, self.num_distractor_colors)
+    def _random_colors(self) -> tuple[int, ...]:
+        if self._color_assignments is not None:
+            return self._color_assignments[self.np_random.integers(len(self._color_assignments))]
+        return tuple(self.np_random.integers(self.num_distractor_colors, size=self.num_blocks).tolist())
 
-    def _parse_colors(self, colors: Any) -> np.ndarray:
+    def _observation(self, state: int) -> np.ndarray:
+        """The read-only observation of ``state`` under the current colours, cached on first use."""
+        obs = self._world.features[state]
+        if self.num_distractor_colors > 0:
+            hot = np.zeros((self.num_blocks, self.num_distractor_colors), dtype=np.float32)
+            hot[np.arange(self.num_blocks), self._colors] = 1.0
+            obs = _read_only(np.concatenate((obs, hot.ravel())))
+        self._observations[state] = obs
+        return obs
+
+    def _parse_colors(self, colors: Any) -> tuple[int, ...]:
         arr = np.asarray(colors)
         if (
             self.num_distractor_colors == 0
@@ -308,9 +503,9 @@ class BlocksWorldEnv(gym.Env):
                 f"options['colors'] must be {self.num_blocks} integers in [0, num_distractor_colors = "
                 f"{self.num_distractor_colors}) (and colours must be on), got {colors!r}"
             )
-        return arr.astype(np.int64)
+        return tuple(arr.tolist())
 
-    def _decode(self, observation: Any) -> tuple[Stacks, np.ndarray | None]:
+    def _decode(self, observation: Any) -> tuple[Stacks, tuple[int, ...] | None]:
         """A configuration (and colours) that emits ``observation``; ValueError if none does."""
         obs = np.asarray(observation, dtype=np.float32)
         P, N, C = self.num_positions, self.num_blocks, self.num_distractor_colors
@@ -325,7 +520,7 @@ class BlocksWorldEnv(gym.Env):
         if C > 0:
             hot = obs[P + N + P * N :].reshape(N, C)
             if np.all(hot.sum(axis=1) == 1):
-                colors = hot.argmax(axis=1).astype(np.int64)
+                colors = tuple(hot.argmax(axis=1).tolist())
         valid = (
             len(focus_p) == 1
             and len(focus_h) == 1
@@ -358,7 +553,7 @@ class BlocksWorldEnv(gym.Env):
         ys, xs = cell(self.goal_position, self.goal_height)
         image[ys, xs] = _GOAL  # a green frame around the goal cell, whatever fills it
         image[ys, xs][3:-3, 3:-3] = _BACKGROUND
-        for p, stack in enumerate(self._stacks):
+        for p, stack in enumerate(self.stacks):
             for h, block in enumerate(stack):
                 ys, xs = cell(p, h)
                 tile = image[ys, xs]

@@ -18,8 +18,11 @@ With 2 pucks on 4x4 cells the MDP has 152 states and its minimal quotient MDP ha
 
 from __future__ import annotations
 
+import functools
+import threading
 from collections import deque
 from itertools import combinations
+from math import comb
 from typing import Any
 
 import gymnasium as gym
@@ -64,6 +67,97 @@ def _transition(counts: np.ndarray, hand: int, action: int) -> tuple[np.ndarray,
     return counts, 0
 
 
+# Grids with more start placements than this draw a start with ``choice`` instead of by one
+# lookup in a table of all of them.
+_MAX_STARTS = 20_000
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+class _Grid:
+    """The states of one ``(num_cells, num_pucks)`` grid met so far, and their transitions.
+
+    One instance per grid is shared by every env of that grid (:func:`_grid`), so that stepping
+    is table lookups. A state is its observation as a tuple (counts, then hand); it gets an
+    index, a read-only observation and its goal flag when first met, and its row of next states
+    (and its successful-action mask) when first left. Tables grow lazily because the number of
+    states, ``C(n+k-1, k) + C(n+k-2, k-1)`` for ``k`` pucks on ``n`` cells, explodes with the
+    parameters; the paper's grid has 152.
+    """
+
+    def __init__(self, num_cells: int, num_pucks: int) -> None:
+        self.num_cells = num_cells
+        self.num_pucks = num_pucks
+        self.num_grid = num_cells**2
+        self.states: list[tuple[int, ...]] = []
+        self.index: dict[tuple[int, ...], int] = {}
+        self.goal: list[bool] = []
+        self.observations: list[np.ndarray] = []
+        self.next: list[list[int] | None] = []
+        self.masks: list[np.ndarray | None] = []
+        self._lock = threading.RLock()  # growth only; lookups of complete entries need none
+        # Every start (pucks on distinct cells, hand empty), in lexicographic order of the cells.
+        self.starts: list[int] | None = None
+        if comb(self.num_grid, num_pucks) <= _MAX_STARTS:
+            self.starts = []
+            for cells in combinations(range(self.num_grid), num_pucks):
+                state = [0] * (self.num_grid + 1)
+                for cell in cells:
+                    state[cell] = 1
+                self.starts.append(self.add(tuple(state)))
+
+    def __reduce__(self) -> tuple:
+        # Copies and pickles resolve to the shared table of the receiving process.
+        return _grid, (self.num_cells, self.num_pucks)
+
+    def add(self, state: tuple[int, ...]) -> int:
+        """Index of a state (its observation as a tuple), registering it when new."""
+        s = self.index.get(state)
+        if s is not None:
+            return s
+        with self._lock:
+            s = self.index.get(state)
+            if s is None:
+                self.states.append(state)
+                self.goal.append(max(state[:-1]) == self.num_pucks)
+                self.observations.append(_read_only(np.array(state, dtype=np.int64)))
+                self.next.append(None)
+                self.masks.append(None)
+                s = len(self.states) - 1
+                self.index[state] = s  # last: a reader that finds the index finds the rest
+            return s
+
+    def expand(self, s: int) -> list[int]:
+        """The next state of every action from state ``s``."""
+        with self._lock:
+            row = self.next[s]
+            if row is None:
+                counts, hand = np.array(self.states[s][:-1], dtype=np.int64), self.states[s][-1]
+                row = []
+                for action in range(self.num_grid):
+                    next_counts, next_hand = _transition(counts, hand, action)
+                    row.append(self.add((*next_counts.tolist(), next_hand)))
+                self.masks[s] = _read_only(np.array([nxt != s for nxt in row]))
+                self.next[s] = row
+            return row
+
+    def mask(self, s: int) -> np.ndarray:
+        """Read-only ``(num_cells**2,)`` bool: the actions that change state ``s``."""
+        mask = self.masks[s]
+        if mask is None:
+            self.expand(s)
+            mask = self.masks[s]
+        return mask
+
+
+@functools.lru_cache(maxsize=None)
+def _grid(num_cells: int, num_pucks: int) -> _Grid:
+    return _Grid(num_cells, num_pucks)
+
+
 class GridPucksEnv(gym.Env):
     """Stack all pucks on one cell of a grid (Figure 1 of the paper).
 
@@ -82,9 +176,15 @@ class GridPucksEnv(gym.Env):
     cell ``(row, col) = divmod(a, num_cells)``, pick or place according to the hand.
 
     Start: the pucks on distinct uniformly random cells, hand empty (never a goal, since at
-    least 2 pucks are apart). ``reset(options={"state": obs})`` (alias ``"observation"``)
-    starts from a given observation-format state instead: a non-goal array of
-    ``num_cells**2`` non-negative counts and a hand in {0, 1} that together hold ``num_pucks``.
+    least 2 pucks are apart): one draw picks one of the ``C(num_cells**2, num_pucks)``
+    placements (up to 20 000 of them; ``choice`` without replacement beyond).
+    ``reset(options={"state": obs})`` (alias ``"observation"``) starts from a given
+    observation-format state instead: a non-goal array of ``num_cells**2`` non-negative counts
+    and a hand in {0, 1} that together hold ``num_pucks``.
+
+    Steps are lookups in tables shared by every env of the same grid and filled on first use;
+    each observation returned is a fresh copy of a cached one (Gymnasium's ``check_env``
+    requires calls not to share observation objects).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -106,53 +206,92 @@ class GridPucksEnv(gym.Env):
         self.num_grid = self.num_cells**2
         self.observation_space = spaces.Box(0, self.num_pucks, (self.num_grid + 1,), np.int64)
         self.action_space = spaces.Discrete(self.num_grid)
-        self._counts = np.zeros(self.num_grid, dtype=np.int64)
-        self._hand = 0
+        self._grid = _grid(self.num_cells, self.num_pucks)
+        self._bind_tables()
+        # A placeholder until the first reset: pucks on the first cells.
+        self._state = self._grid.add((1,) * self.num_pucks + (0,) * (self.num_grid - self.num_pucks + 1))
         self._elapsed = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        options = options or {}
-        state = options.get("state", options.get("observation"))
+        state = options.get("state", options.get("observation")) if options else None
         if state is not None:
-            self._counts, self._hand = self._parse_state(state)
+            counts, hand = self._parse_state(state)
+            self._state = self._grid.add((*counts.tolist(), hand))
+        elif self._starts is not None:
+            self._state = self._starts[self.np_random.integers(len(self._starts))]
         else:
             cells = self.np_random.choice(self.num_grid, size=self.num_pucks, replace=False)
-            self._counts = np.zeros(self.num_grid, dtype=np.int64)
-            self._counts[cells] = 1
-            self._hand = 0
+            counts = np.zeros(self.num_grid, dtype=np.int64)
+            counts[cells] = 1
+            self._state = self._grid.add((*counts.tolist(), 0))
         self._elapsed = 0
-        return self._obs(), {}
+        return self._observations[self._state].copy(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be an integer in [0, {self.num_grid}), got {action!r}")
-        self._counts, self._hand = _transition(self._counts, self._hand, int(action))
+        if action.__class__ is not int or not 0 <= action < self.num_grid:
+            action = self._action_index(action)
+        row = self._next[self._state]
+        if row is None:
+            row = self._grid.expand(self._state)
+        state = self._state = row[action]
         self._elapsed += 1
-        terminated = _is_goal(self._counts, self.num_pucks)
+        terminated = self._goal[state]
         reward = GOAL_REWARD if terminated else 0.0
-        truncated = self._elapsed >= self.max_steps
-        return self._obs(), reward, terminated, truncated, {"is_success": terminated}
+        return (
+            self._observations[state].copy(),
+            reward,
+            terminated,
+            self._elapsed >= self.max_steps,
+            {"is_success": terminated},
+        )
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        return render_grid(self._counts, self._hand, self.num_cells, self.num_pucks)
+        state = self._grid.states[self._state]
+        return render_grid(np.array(state[:-1], dtype=np.int64), state[-1], self.num_cells, self.num_pucks)
 
     # ------------------------------------------------------------------ helpers
     def successful_action_mask(self) -> np.ndarray:
-        """``(num_cells**2,)`` bool: the actions that change the state (all places; picks of non-empty cells)."""
-        if self._hand:
-            return np.ones(self.num_grid, dtype=bool)
-        return self._counts > 0
+        """``(num_cells**2,)`` bool: the actions that change the state (all places; picks of non-empty cells).
+
+        The array is a shared read-only table row: copy it before modifying it.
+        """
+        return self._grid.mask(self._state)
 
     def exact_model(self) -> ExactModel:
         """The exact model of this env's MDP (see :func:`grid_pucks_exact_model`)."""
         return grid_pucks_exact_model(self.num_cells, self.num_pucks)
 
-    def _obs(self) -> np.ndarray:
-        return np.append(self._counts, self._hand).astype(np.int64)
+    # The grid's growing tables, bound to the env so that a step does no attribute chasing.
+    # Copies and pickles leave them out and bind those of the shared grid again.
+    _TABLE_VIEWS = ("_next", "_goal", "_observations", "_starts")
+
+    def _bind_tables(self) -> None:
+        self._next = self._grid.next
+        self._goal = self._grid.goal
+        self._observations = self._grid.observations
+        self._starts = self._grid.starts
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for name in self._TABLE_VIEWS:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_tables()
+
+    def _action_index(self, action: Any) -> int:
+        """``action`` as an int, or ValueError (the slow path of :meth:`step`)."""
+        if isinstance(action, np.integer) and 0 <= action < self.num_grid:
+            return int(action)
+        if self.action_space.contains(action):
+            return int(action)
+        raise ValueError(f"action must be an integer in [0, {self.num_grid}), got {action!r}")
 
     def _parse_state(self, state: Any) -> tuple[np.ndarray, int]:
         arr = np.asarray(state)

@@ -24,6 +24,11 @@ Rules (SPEC 1.1), with the choices the SPEC leaves open:
 * Start: radii uniform in ``radius_range`` (inclusive), then positions uniform over all
   non-touching in-bounds configurations (joint rejection sampling; if that keeps failing, as in a
   crowded world, one puck per random grid cell); a start satisfying the goal is redrawn.
+* Size-dependent defaults scale with ``size / 112``, rounded half up: radius range (7, 11) ->
+  (4, 6) at 56 px, link slack 8 -> 4 at 56 px.
+* Observations: ``{"image": (1, size, size) float32, "hand": 0/1}``; the image is a fresh copy
+  at every call, so an observation a caller keeps is never mutated and Gymnasium's data-reuse
+  check stays quiet (cost: about 3 us per step at 112 px, a third of a rejected random step).
 * Height noise: when ``height_noise > 0`` every observation gets fresh Gaussian noise of that std
   on the puck pixels only (background stays exactly 0), clipped to the observation bounds. The
   noise is sensor noise: it is drawn again at every step, rejected ones included.
@@ -42,6 +47,10 @@ centre distances and radii of every puck, so the blocks of a reward-respecting S
 not a finite list of named actions (and the reference has none); ``label_all_actions`` raises
 ``NotImplementedError`` there and the per-step ``info["action_label"]`` is -1 (unknown).
 States that satisfy the goal are terminal and take no actions: their labels are -1.
+Note that the action-type labelling is reward-respecting but not itself stable (SSP): e.g. for
+stack 3, "pick a ground puck" leads from three ground pucks to a state offering "place on a stack
+of height 1" and from a 2-stack plus a ground puck to one offering "place on a stack of height 2".
+A partition OPI refines further can therefore still be right.
 """
 
 from __future__ import annotations
@@ -186,12 +195,10 @@ class PucksWorldEnv(gym.Env):
         size = int(num_cells) * int(cell_size)
         if radius_range is None:
             radius_range = default_radius_range(size)
-        if (
-            len(tuple(radius_range)) != 2
-            or not all(isinstance(r, (int, np.integer)) and not isinstance(r, bool) for r in radius_range)
-        ):
+        pair = tuple(radius_range) if isinstance(radius_range, (tuple, list, np.ndarray)) else ()
+        if len(pair) != 2 or not all(isinstance(r, (int, np.integer)) and not isinstance(r, bool) for r in pair):
             raise ValueError(f"radius_range must be two integers (r_min, r_max), got {radius_range!r}")
-        r_min, r_max = (int(r) for r in radius_range)
+        r_min, r_max = (int(r) for r in pair)
         if not 1 <= r_min <= r_max:
             raise ValueError(f"radius_range must satisfy 1 <= r_min <= r_max, got {radius_range!r}")
         if 2 * r_max > cell_size:
@@ -263,6 +270,8 @@ class PucksWorldEnv(gym.Env):
             self._completing_label = index.get(PLACE_COMPLETING_TWO_STACKS, UNKNOWN_LABEL)
 
         self._stamps: dict[int, np.ndarray] = {}
+        self._antistamps: dict[int, np.ndarray] = {}
+        self._offset_cache: dict[int, np.ndarray] = {}
         self._inbounds: dict[int, np.ndarray] = {}
         self._hand_obs = (np.int64(0), np.int64(1))
         # Mutable state; filled by reset / set_layout.
@@ -278,7 +287,7 @@ class PucksWorldEnv(gym.Env):
         self._stacks: list[list[int]] = []
         self._held = -1
         self._steps = 0
-        self._targets: np.ndarray | None = None
+        self._pieces: tuple[np.ndarray | None, list] | None = None
         self._noise_pixels: np.ndarray | None = None
         self._has_state = False
 
@@ -303,7 +312,11 @@ class PucksWorldEnv(gym.Env):
         return self._observation(), {"action_label": UNKNOWN_LABEL, "action_succeeded": False}
 
     def step(self, action: int):
-        """Pick (empty hand) or place (full hand) at pixel ``divmod(action, size)``."""
+        """Pick (empty hand) or place (full hand) at pixel ``divmod(action, size)``.
+
+        ``info["action_label"]`` is the ground-truth label of the (state, action) pair just taken
+        (-1 for tasks without ground truth), ``info["action_succeeded"]`` whether it changed the state.
+        """
         a = int(action)
         size = self.size
         if not self._has_state:
@@ -429,7 +442,11 @@ class PucksWorldEnv(gym.Env):
 
     def successful_action_mask(self) -> np.ndarray:
         """``(A,)`` bool: the actions that would change the state (succeed) in the current state."""
-        return self._action_targets() >= 0
+        free, pieces = self._action_pieces()
+        mask = np.zeros((self.size, self.size), bool) if free is None else free.copy()
+        for _, y0, y1, x0, x1, m in pieces:
+            mask[y0:y1, x0:x1] |= m
+        return mask.reshape(-1)
 
     def label_all_actions(self) -> np.ndarray:
         """``(A,)`` int64 ground-truth label of every action in the current state (names: ``label_names``).
@@ -456,7 +473,7 @@ class PucksWorldEnv(gym.Env):
                     label = self._completing_label
                 table[s_idx + 1] = label
             table[n_stacks + 1] = self._place_label[0]
-        return table[targets + 1]
+        return np.take(table, targets + 1)
 
     # ------------------------------------------------------------------ internals
 
@@ -468,6 +485,20 @@ class PucksWorldEnv(gym.Env):
         stamp = self._stamps.get(radius)
         if stamp is None:
             stamp = self._stamps[radius] = _disc_stamp(radius)
+        return stamp
+
+    def _offsets(self, radius: int) -> np.ndarray:
+        """Flat-index offsets of a disc's footprint from its centre pixel (fancy stores beat masks)."""
+        offsets = self._offset_cache.get(radius)
+        if offsets is None:
+            dy, dx = np.nonzero(self._stamp(radius))
+            offsets = self._offset_cache[radius] = (dy - (radius - 1)) * self.size + (dx - (radius - 1))
+        return offsets
+
+    def _antistamp(self, radius: int) -> np.ndarray:
+        stamp = self._antistamps.get(radius)
+        if stamp is None:
+            stamp = self._antistamps[radius] = ~self._stamp(radius)
         return stamp
 
     def _observation(self) -> dict[str, Any]:
@@ -484,14 +515,23 @@ class PucksWorldEnv(gym.Env):
         return {"image": image, "hand": self._hand_obs[self._held >= 0]}
 
     def _changed(self) -> None:
-        self._targets = None
+        self._pieces = None
         self._noise_pixels = None
 
     def _draw_region(self, y0: int, y1: int, x0: int, x1: int) -> None:
         """Redraw the pixels [y0, y1) x [x0, x1) from the pucks on the board (layer order)."""
-        if y1 - y0 == self.size and x1 - x0 == self.size:
+        size = self.size
+        if y1 - y0 == size and x1 - x0 == size:
+            # whole image (reset, set_layout): every footprint is inside, so flat indices work
             self._image.fill(0.0)
             self._vis.fill(0)
+            flat_image, flat_vis = self._depth.reshape(-1), self._vis_flat
+            order = sorted((self._layer[i], i) for i, s in enumerate(self._stack_of) if s is not None)
+            for lay, i in order:
+                idx = self._offsets(self._pr[i]) + (self._py[i] * size + self._px[i])
+                flat_image[idx] = lay + 1
+                flat_vis[idx] = i + 1
+            return
         else:
             self._image[y0:y1, x0:x1] = 0.0
             self._vis[y0:y1, x0:x1] = 0
@@ -548,9 +588,9 @@ class PucksWorldEnv(gym.Env):
                     self._draw_puck_region(h)
                     break
         else:  # h is the highest puck on each of its pixels: stamp it
-            mask = self._stamp(r)
-            self._image[y - r + 1 : y + r, x - r + 1 : x + r][mask] = lay + 1
-            self._vis[y - r + 1 : y + r, x - r + 1 : x + r][mask] = h + 1
+            idx = self._offsets(r) + (y * self.size + x)
+            self._depth.reshape(-1)[idx] = lay + 1
+            self._vis_flat[idx] = h + 1
         self._changed()
 
     def _set_state(self, ys: list[int], xs: list[int], rs: list[int], stacks: list[list[int]], held: int) -> None:
@@ -673,27 +713,30 @@ class PucksWorldEnv(gym.Env):
             self._inbounds[radius] = m
         return m
 
-    def _action_targets(self) -> np.ndarray:
-        """``(A,)`` int64 outcome of every action, cached per state.
+    def _action_pieces(self) -> tuple[np.ndarray | None, list[tuple[int, int, int, int, int, np.ndarray]]]:
+        """The succeeding actions of the current state, cached: ``(free, pieces)``.
 
-        Empty hand: index of the stack whose top is picked, or -1. Full hand: index of the stack
-        placed on, ``len(stacks)`` for the ground, or -1 (rejected).
+        ``free`` is the ``(size, size)`` map of succeeding ground placements (``None`` with an
+        empty hand); each piece ``(stack index, y0, y1, x0, x1, mask)`` marks the pixels of a box
+        whose action picks the top of / places onto that stack.
         """
         self._require_state()
-        if self._targets is not None:
-            return self._targets
+        if self._pieces is not None:
+            return self._pieces
         size = self.size
-        stacks = self._stacks
+        py, px, pr, vis = self._py, self._px, self._pr, self._vis
+        pieces = []
+        free = None
         if self._held < 0:
-            table = np.full(self.num_pucks + 1, -1, np.int64)
-            for s_idx, s in enumerate(stacks):
-                table[s[-1] + 1] = s_idx
-            targets = table[self._vis_flat]
+            for s_idx, s in enumerate(self._stacks):
+                # the top's visible pixels lie in its own footprint box
+                t = s[-1]
+                y0, y1, x0, x1 = py[t] - pr[t] + 1, py[t] + pr[t], px[t] - pr[t] + 1, px[t] + pr[t]
+                pieces.append((s_idx, y0, y1, x0, x1, vis[y0:y1, x0:x1] == t + 1))
         else:
-            r = self._pr[self._held]
+            r = pr[self._held]
             inb = self._inbounds_mask(r)
             free = inb.copy()
-            py, px, pr = self._py, self._px, self._pr
             for i, s in enumerate(self._stack_of):
                 if s is None:
                     continue
@@ -701,21 +744,37 @@ class PucksWorldEnv(gym.Env):
                 y0, y1 = max(py[i] - big + 1, 0), min(py[i] + big, size)
                 x0, x1 = max(px[i] - big + 1, 0), min(px[i] + big, size)
                 sy, sx = py[i] - big + 1, px[i] - big + 1
-                free[y0:y1, x0:x1] &= ~self._stamp(big)[y0 - sy : y1 - sy, x0 - sx : x1 - sx]
-            out = np.where(free, len(stacks), -1).astype(np.int64)
-            for s_idx, s in enumerate(stacks):
+                free[y0:y1, x0:x1] &= self._antistamp(big)[y0 - sy : y1 - sy, x0 - sx : x1 - sx]
+            for s_idx, s in enumerate(self._stacks):
+                # stable pixels: visible top of s, inside the bottom's footprint, disc in bounds
                 t, b = s[-1], s[0]
-                rt = pr[t]
-                y0, y1 = py[t] - rt + 1, py[t] + rt
-                x0, x1 = px[t] - rt + 1, px[t] + rt
-                yy = np.arange(y0, y1)[:, None] - py[b]
-                xx = np.arange(x0, x1)[None, :] - px[b]
-                m = (self._vis[y0:y1, x0:x1] == t + 1) & (yy * yy + xx * xx < pr[b] * pr[b]) & inb[y0:y1, x0:x1]
-                out[y0:y1, x0:x1][m] = s_idx
-            targets = out.reshape(-1)
-        targets.flags.writeable = False
-        self._targets = targets
-        return targets
+                rt, rb = pr[t], pr[b]
+                y0, y1 = max(py[t] - rt, py[b] - rb) + 1, min(py[t] + rt, py[b] + rb)
+                x0, x1 = max(px[t] - rt, px[b] - rb) + 1, min(px[t] + rt, px[b] + rb)
+                sy, sx = py[b] - rb + 1, px[b] - rb + 1
+                m = vis[y0:y1, x0:x1] == t + 1
+                m &= self._stamp(rb)[y0 - sy : y1 - sy, x0 - sx : x1 - sx]
+                m &= inb[y0:y1, x0:x1]
+                pieces.append((s_idx, y0, y1, x0, x1, m))
+        self._pieces = (free, pieces)
+        return self._pieces
+
+    def _action_targets(self) -> np.ndarray:
+        """``(A,)`` int16 outcome of every action: with an empty hand the index of the stack whose
+        top is picked, with a full hand the index of the stack placed onto or ``len(stacks)`` for
+        the ground; -1 for a rejected action."""
+        free, pieces = self._action_pieces()
+        size = self.size
+        if free is None:
+            out = np.full((size, size), -1, np.int16)
+        else:
+            # arithmetic, not out[free] = ...: a masked store over the whole image is ~10x slower
+            out = free.astype(np.int16)
+            out *= len(self._stacks) + 1
+            out -= 1
+        for s_idx, y0, y1, x0, x1, m in pieces:
+            out[y0:y1, x0:x1][m] = s_idx
+        return out.reshape(-1)
 
 
 # ---------------------------------------------------------------------- rendering for people

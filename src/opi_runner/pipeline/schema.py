@@ -83,6 +83,8 @@ class DRNSettings:
 @dataclass
 class ClassifierConfig:
     name: str = "decision_tree"
+    # States per predict_all_actions call in State Projection (large for trees: call overhead).
+    projection_batch_size: int = 4096
     drn: DRNSettings = field(default_factory=DRNSettings)
 
 
@@ -194,6 +196,7 @@ def validate(cfg: RunConfig) -> None:
     _within("collect.dqn.gamma", d.gamma, 0.0, 1.0)
     _one_of("classifier.name", cfg.classifier.name, CLASSIFIERS)
     _at_least("classifier.drn.steps", cfg.classifier.drn.steps, 1)
+    _at_least("classifier.projection_batch_size", cfg.classifier.projection_batch_size, 1)
     _at_least("plan.episodes", cfg.plan.episodes, 1)
     _within("plan.gamma", cfg.plan.gamma, 0.0, 1.0)
     _one_of("transfer.method", cfg.transfer.method, TRANSFER_METHODS)

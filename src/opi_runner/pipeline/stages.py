@@ -270,7 +270,10 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
         store = TransitionStore.load(collected.path / "dataset.npz")
         env = make_env(cfg.env)
         t = cfg.thresholds
-        opi_cfg = OPIConfig(ta=t.ta, tc=t.tc, max_blocks=t.max_blocks, max_iterations=t.max_iterations, ta_counts=t.ta_counts)
+        opi_cfg = OPIConfig(
+            ta=t.ta, tc=t.tc, max_blocks=t.max_blocks, max_iterations=t.max_iterations,
+            ta_counts=t.ta_counts, projection_batch_size=cfg.classifier.projection_batch_size,
+        )
         result = online_partition_iteration(
             store, make_classifier_factory(cfg, env), opi_cfg, seed=cfg.seed, progress=show_progress()
         )
