@@ -53,7 +53,8 @@ def main() -> None:
     th.set_num_threads(1)
     print(f"torch {th.__version__}, {th.get_num_threads()} thread, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    print(f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8} {'act ms':>8} {'(cpu)':>8}")
+    header = f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8}"
+    print(f"{header} {'act ms':>8} {'(cpu)':>8}")
     for name, env_kwargs, second_stride in SCALES:
         config = DQNConfig(total_steps=60 + args.steps, second_stride=second_stride, optimizer="adam")
         result = {}
@@ -73,7 +74,6 @@ def main() -> None:
             f"{name:<20} {steps / wall:>16.1f} {steps / cpu:>8.1f} {1e3 * train_wall / args.train_steps:>14.1f} "
             f"{1e3 * train_cpu / args.train_steps:>8.1f} {1e3 * act_wall / reps:>8.2f} {1e3 * act_cpu / reps:>8.2f}"
         )
-        del model
     print("collect: env steps/s over learning_starts (60 random steps) + --steps steps with one update each;")
     print("train step: DQN.train on a batch of 32 (online + target pass, backward, optimizer); act: greedy predict().")
     print(f"load average at the end {os.getloadavg()[0]:.1f}")

@@ -21,6 +21,12 @@ Two ground truths are scored (ARI, NMI, purity of the learned blocks):
 Each is scored on the dataset's transitions (OPI's block labels) and on every pixel action of
 fresh states (the final classifier's predictions, i.e. what State Projection sees).
 
+Thresholds: with 2 pucks the projection's typical error is a hand-full state whose key misses
+the small "place on the puck" block (no pixel of it predicted with confidence >= T_c), not a
+phantom block; the transitions into such states land in the wrong block, and the next
+iteration splits them off when they are more than T_a. So T_c = 0.9 (not 0.99) and T_a = 100.
+With T_c = 0.95, T_a = 50, seed 1 split phantom blocks up to the cap of 10 (mean reward 7.8).
+
 Usage::
 
     .venv/bin/python scripts/pucks_stack2_drn.py --size 56 --steps 5000 --drn-steps 300 --seed 0
@@ -114,8 +120,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("outputs/pucks_stack2_drn"))
     parser.add_argument("--p-success", type=float, default=0.5, help="share of state-changing exploration actions")
-    parser.add_argument("--ta", type=int, default=50, help="block size threshold T_a")
-    parser.add_argument("--tc", type=float, default=0.95, help="confidence threshold T_c")
+    parser.add_argument("--ta", type=int, default=100, help="block size threshold T_a")
+    parser.add_argument("--tc", type=float, default=0.9, help="confidence threshold T_c")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--fresh-states", type=int, default=20, help="fresh states scored on every action")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")

@@ -9,6 +9,7 @@ classifier:
   drn: {steps: 30, width: 16, eval_every: 10, batch_size: 32}
 collect:
   last_n: 20000
-  dqn: {exploration_steps: 150, buffer_size: 1000, second_stride: 1, learning_starts: 60}
+  # One update every 4 steps: CPU seconds, not learning, are what smoke needs.
+  dqn: {exploration_steps: 150, buffer_size: 1000, second_stride: 1, learning_starts: 60, train_freq: 4}
 transfer:
   steps: 300

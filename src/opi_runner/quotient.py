@@ -10,6 +10,7 @@ depends only on the block, so a state whose key never appeared in the data can s
 
 from __future__ import annotations
 
+import bisect
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -191,8 +192,9 @@ class QuotientPolicy:
         membership[blocks[keep]] = True
         return self.quotient.state_of_key(membership)
 
-    def act(self, obs: Any) -> int:
-        """One action for observation ``obs``."""
+    def action_distribution(self, obs: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """The concrete actions ``act`` samples from for ``obs`` and their probabilities
+        (None: uniform): the actions of the best-Q predicted block, weighted by confidence."""
         blocks, confidence, keep = self.predict(obs)
         candidates = np.unique(blocks[keep])
         q = self.q_values[candidates]
@@ -205,8 +207,38 @@ class QuotientPolicy:
             block = tied[0]
         actions = np.flatnonzero(keep & (blocks == block))
         weights = confidence[actions].astype(np.float64)
-        weights = weights / weights.sum() if weights.sum() > 0 else None
+        return actions, (weights / weights.sum() if weights.sum() > 0 else None)
+
+    def act(self, obs: Any) -> int:
+        """One action for observation ``obs``."""
+        actions, weights = self.action_distribution(obs)
         return int(self.rng.choice(actions, p=weights))
+
+
+class MemoQuotientPolicy(QuotientPolicy):
+    """A :class:`QuotientPolicy` that remembers each state's action distribution.
+
+    For small discrete worlds (blocks world has 60 observed states) the classifier then runs
+    once per distinct state instead of once per step; the sampled actions follow exactly the
+    same distribution. Only for array observations (the key is the observation's bytes).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._memo: dict[bytes, tuple[list[int], list[float]]] = {}
+
+    def act(self, obs: Any) -> int:
+        key = np.asarray(obs).tobytes()
+        entry = self._memo.get(key)
+        if entry is None:
+            actions, weights = self.action_distribution(obs)
+            if weights is None:
+                weights = np.full(len(actions), 1.0 / len(actions))
+            # Plain lists: bisect on them is ~50x cheaper per step than numpy calls.
+            entry = self._memo[key] = (actions.tolist(), np.cumsum(weights).tolist())
+        actions, cumulative = entry
+        index = bisect.bisect_right(cumulative, self.rng.random() * cumulative[-1])
+        return actions[min(index, len(actions) - 1)]
 
 
 class _Actor(Protocol):

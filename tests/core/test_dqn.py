@@ -49,7 +49,10 @@ FINE = conv_layers_with_output_stride(4)
 # ------------------------------------------------------------------------- network
 
 
-@pytest.mark.parametrize(("size", "layers", "map_size"), [(112, PAPER_CONV_LAYERS, 14), (56, PAPER_CONV_LAYERS, 7), (56, FINE, 14), (100, PAPER_CONV_LAYERS, 13)])
+@pytest.mark.parametrize(
+    ("size", "layers", "map_size"),
+    [(112, PAPER_CONV_LAYERS, 14), (56, PAPER_CONV_LAYERS, 7), (56, FINE, 14), (100, PAPER_CONV_LAYERS, 13)],
+)
 def test_q_values_have_one_entry_per_pixel(size, layers, map_size):
     net = FCNQNetwork(size, layers)
     image = th.rand(3, 1, size, size)
@@ -127,7 +130,10 @@ def _greedy_pixels(net: FCNQNetwork, maps: th.Tensor, gen: th.Generator) -> np.n
     return np.concatenate(hits)
 
 
-@pytest.mark.parametrize(("size", "layers", "both_ways"), [(56, PAPER_CONV_LAYERS, True), (56, FINE, True), (112, PAPER_CONV_LAYERS, False)])
+@pytest.mark.parametrize(
+    ("size", "layers", "both_ways"),
+    [(56, PAPER_CONV_LAYERS, True), (56, FINE, True), (112, PAPER_CONV_LAYERS, False)],
+)
 def test_reachable_mask_is_the_set_of_greedy_pixels(size, layers, both_ways):
     net = FCNQNetwork(size, layers)
     mask = reachable_action_mask(net).reshape(-1)
@@ -245,7 +251,11 @@ def test_optimizer_choice(optimizer, cls):
         assert model.policy.optimizer.defaults["momentum"] == pytest.approx(0.9)
 
 
-@pytest.mark.parametrize("bad", [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3), dict(learning_starts=-1), dict(n_envs=0)])
+@pytest.mark.parametrize(
+    "bad",
+    [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3),
+     dict(learning_starts=-1), dict(n_envs=0), dict(exploration_final_eps=2.0)],
+)
 def test_invalid_config_raises(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         DQNConfig(**bad)

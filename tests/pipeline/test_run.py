@@ -56,6 +56,6 @@ def test_pucks_dqn_drn_end_to_end(runner) -> None:
     runner("env=pucks_stack2", "collect=dqn", "classifier=drn", "thresholds=pucks", "scale=smoke")
     (run,) = finished(runner.runs())
     m = run.data.metrics
-    assert m["collect/dataset_size"] == 300
+    assert m["collect/dataset_size"] == 200
     assert "partition/num_blocks" in m and "plan/mean_episode_reward" in m
     assert "partition/ari" in m  # scored against the ground-truth labels

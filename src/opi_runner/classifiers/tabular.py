@@ -137,7 +137,7 @@ class TabularBlockClassifier(StateActionClassifier):
         return self._proba_rows(self.pair_features(states, actions))
 
     def predict_all_actions(self, states: Observations) -> tuple[np.ndarray, np.ndarray]:
-        n, a = obs_len(states), self._num_actions
+        a = self._num_actions
         # Tabular datasets repeat states a lot: score each distinct state once.
         distinct, inverse = _unique_rows(self.state_features(states))
         m = len(distinct)

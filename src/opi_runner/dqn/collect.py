@@ -125,7 +125,11 @@ class DQNConfig:
             optimizer_class, optimizer_kwargs = th.optim.SGD, {"momentum": self.momentum}
         else:
             optimizer_class, optimizer_kwargs = th.optim.Adam, {}
-        return {"conv_layers": self.conv_layers, "optimizer_class": optimizer_class, "optimizer_kwargs": optimizer_kwargs}
+        return {
+            "conv_layers": self.conv_layers,
+            "optimizer_class": optimizer_class,
+            "optimizer_kwargs": optimizer_kwargs,
+        }
 
 
 def make_dqn(env: Any, config: DQNConfig, seed: int | None = None, device: str = "auto") -> DQN:
@@ -255,8 +259,8 @@ class _Recorder(BaseCallback):
             self.any_label |= label is not None
             self.ring["actions"][slot] = int(np.asarray(actions).reshape(-1)[i])
             self.ring["rewards"][slot] = float(rewards[i])
-            self.ring["terminated"][slot] = info.get("opi_terminated", bool(dones[i]) and not info.get("TimeLimit.truncated", False))
-            self.ring["truncated"][slot] = info.get("opi_truncated", info.get("TimeLimit.truncated", False))
+            self.ring["terminated"][slot] = info["opi_terminated"]
+            self.ring["truncated"][slot] = info["opi_truncated"]
             self.ring["done"][slot] = bool(dones[i])
             self.ring["is_start"][slot] = self.is_start[i]
             self.ring["labels"][slot] = -1 if label is None else int(label)
@@ -319,8 +323,11 @@ def collect_with_dqn(
 
     Every env step is recorded as it happens (observation, action, reward, next observation
     with SB3's auto-reset undone, terminated, truncated, is_start, ``info["action_label"]``);
-    the last ``last_n`` form the OPI dataset. Same seed, same result on CPU. The global torch
-    thread setting is left to the caller.
+    the last ``last_n`` form the OPI dataset, in step order; with ``n_envs > 1`` the envs'
+    transitions interleave (row ``i + n_envs`` is the same env's step after row ``i``). Same
+    seed, same result on CPU. The global torch thread setting is left to the caller. Memory:
+    the dataset holds ``2 * last_n`` images (about 2 GB for 20 000 at 112x112, float32) and
+    SB3's replay buffer ``2 * buffer_size`` more.
 
     :param env_id: Gymnasium id of a pucks-world env (``opi/PucksStack2-v0``, ...).
     :param env_kwargs: keyword arguments for ``gymnasium.make``.
@@ -350,7 +357,12 @@ def collect_with_dqn(
     recorder = _Recorder(capacity=min(int(last_n), steps), every=max(1, steps // config.n_envs // _SERIES_POINTS))
     callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
     start = time.perf_counter()
-    model.learn(total_timesteps=config.total_steps, callback=CallbackList(callbacks), log_interval=None, progress_bar=progress)  # type: ignore[arg-type]
+    model.learn(
+        total_timesteps=config.total_steps,
+        callback=CallbackList(callbacks),
+        log_interval=None,  # type: ignore[arg-type]  (None: SB3 never dumps its logs)
+        progress_bar=progress,
+    )
     wall = time.perf_counter() - start
 
     store = recorder.store()

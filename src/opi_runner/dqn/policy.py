@@ -95,7 +95,12 @@ class FCNQNetwork(nn.Module):
     :param in_channels: channels of the input image (1 for the pucks world depth image).
     """
 
-    def __init__(self, image_size: int, conv_layers: Sequence[Sequence[int]] = PAPER_CONV_LAYERS, in_channels: int = 1) -> None:
+    def __init__(
+        self,
+        image_size: int,
+        conv_layers: Sequence[Sequence[int]] = PAPER_CONV_LAYERS,
+        in_channels: int = 1,
+    ) -> None:
         super().__init__()
         if int(image_size) < 1:
             raise ValueError(f"image_size must be >= 1, got {image_size!r}")

@@ -6,7 +6,6 @@ import logging
 import random
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf

@@ -2,31 +2,27 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import pickle
 from pathlib import Path
-from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
-from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.cache import StageCache
 from opi_runner.pipeline.schema import ConfigError, RunConfig
 from opi_runner.pipeline.stages import (
     StageResult,
-    _config_dict,
+    check_cached_inputs,
     check_env,
     collect_series,
     collect_stage,
-    exact_model_for,
     load_partition,
     make_env,
+    partition_metrics,
     partition_stage,
-    show_progress,
+    plan_stage,
 )
 from opi_runner.pipeline.tracking import Tracker
-from opi_runner.spaces_util import obs_stack
 
 log = logging.getLogger("opi_runner")
 
@@ -34,6 +30,7 @@ log = logging.getLogger("opi_runner")
 def preflight(cfg: RunConfig) -> None:
     """Every check that needs no compute: envs build, choices fit together."""
     check_env(cfg.env)
+    check_cached_inputs(cfg, StageCache(cfg.cache_dir))
     if cfg.transfer.method != "none":
         if cfg.transfer.source != cfg.env.name:
             raise ConfigError(
@@ -55,94 +52,6 @@ def preflight(cfg: RunConfig) -> None:
         env.close()
         if not has_mask:
             raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")
-
-
-def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: Any) -> dict[str, float]:
-    """Blocks found, and agreement with the exact minimal partition or the ground truth."""
-    from opi_runner.experience import TransitionStore
-    from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
-
-    metrics = {
-        "partition/num_blocks": float(result.num_blocks),
-        "partition/num_state_blocks": float(result.num_state_blocks),
-        "partition/iterations": float(len(result.trace)),
-        "partition/converged": float(result.converged),
-    }
-    last = result.trace[-1] if result.trace else {}
-    for name, value in last.items():
-        if name not in ("iteration", "num_blocks", "num_state_blocks") and isinstance(value, (int, float)):
-            metrics[f"partition/{name}"] = float(value)
-    store = TransitionStore.load(collected.path / "dataset.npz")
-    model = exact_model_for(cfg.env, env)
-    reference = None
-    if model is not None:
-        exact = minimal_partition(model)
-        metrics["partition/minimal_blocks"] = float(exact.num_blocks)
-        metrics["partition/minimal_state_blocks"] = float(exact.num_state_blocks)
-        reference = store_pair_labels(store, model, exact)
-    elif store.labels is not None and np.all(store.labels >= 0):
-        reference = store.labels
-    if reference is not None:
-        scores = score_partition(result.block_labels, reference)
-        metrics["partition/ari"] = scores["ari"]
-        metrics["partition/nmi"] = scores["nmi"]
-        metrics["partition/purity"] = scores["purity"]
-        metrics["partition/reference_blocks_visited"] = float(scores["reference_blocks"])
-    return metrics
-
-
-class StartRecorder(gym.Wrapper):
-    """Remembers the first observation of every episode (to score against exact optima)."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.starts: list[Any] = []
-
-    def reset(self, **kwargs: Any):
-        obs, info = self.env.reset(**kwargs)
-        self.starts.append(obs)
-        return obs, info
-
-
-def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> StageResult:
-    """Quotient MDP, value iteration, and evaluation episodes in the real env."""
-    spec = {"plan": _config_dict(cfg.plan), "tc": cfg.thresholds.tc, "seed": cfg.seed}
-    key = stage_key("plan", spec, {"partition": partitioned.key})
-
-    def compute(out: Path) -> None:
-        from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
-
-        result = load_partition(partitioned)
-        quotient = QuotientMDP.from_partition(result)
-        q_values = quotient.value_iteration(gamma=cfg.plan.gamma)
-        env = StartRecorder(make_env(cfg.env))
-        policy = QuotientPolicy(
-            quotient, result.classifier, tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), q_values=q_values
-        )
-        evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=show_progress())
-        metrics = {
-            "plan/mean_episode_reward": float(evaluation.mean_reward),
-            "plan/success_rate": float(evaluation.success_rate),
-            "plan/mean_episode_length": float(np.mean(evaluation.episode_lengths)),
-            "plan/abstract_states": float(quotient.num_states),
-            "plan/abstract_actions": float(quotient.num_abstract_actions),
-        }
-        model = exact_model_for(cfg.env, env)
-        if model is not None:
-            # The best return from the very start states the evaluation episodes had.
-            starts = model.state_indices(obs_stack(env.starts[: cfg.plan.episodes]))
-            metrics["plan/optimal_episode_reward"] = float(model.optimal_values()[starts].mean())
-        env.close()
-        (out / "metrics.json").write_text(json.dumps(metrics))
-        (out / "episodes.json").write_text(
-            json.dumps({"reward": list(map(float, evaluation.episode_rewards)), "length": list(map(int, evaluation.episode_lengths))})
-        )
-        with open(out / "quotient.pkl", "wb") as fh:
-            pickle.dump(quotient, fh)
-
-    path, cached = cache.get_or_compute(key, compute)
-    metrics = json.loads((path / "metrics.json").read_text())
-    return StageResult(key, path, cached, metrics)
 
 
 def _pictures(cfg: RunConfig, collected: StageResult, partitioned: StageResult, planned: StageResult | None,

@@ -17,11 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import ConfigError, EnvConfig, RunConfig
-from opi_runner.pipeline.tracking import Tracker
+from opi_runner.spaces_util import obs_stack
 
 log = logging.getLogger(__name__)
 
@@ -34,8 +35,6 @@ def show_progress() -> bool:
 # ----------------------------------------------------------------------------- environments
 def make_env(env_cfg: EnvConfig, **extra: Any):
     """``gymnasium.make`` of the configured env (the opi/ ids are registered on import)."""
-    import gymnasium as gym
-
     import opi_runner  # noqa: F401  (registers opi/ ids)
 
     return gym.make(env_cfg.id, **{**dict(env_cfg.kwargs), **extra})
@@ -55,7 +54,6 @@ def _key_for_env_error(env_cfg: EnvConfig, message: str) -> str:
 def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
     """Build the env once before any compute: unknown ids, bad kwargs and non-Discrete action
     spaces become :class:`ConfigError` naming the key."""
-    import gymnasium as gym
 
     import opi_runner  # noqa: F401
 
@@ -159,14 +157,50 @@ def _mixed_policy(env: Any, succeed_prob: float):
     return policy
 
 
-def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> StageResult:
-    """Collect experience (random, mixed or DQN) and keep the last ``collect.last_n`` transitions."""
+def collect_key(cfg: RunConfig) -> str:
+    """Cache key of the collect stage: the env, the collector (only its own settings) and the seed."""
     spec = {"env": _config_dict(cfg.env), "collect": _config_dict(cfg.collect), "seed": cfg.seed}
     if cfg.collect.name != "dqn":
         spec["collect"].pop("dqn")
     if cfg.collect.name != "mixed":
         spec["collect"].pop("succeed_prob")
-    key = stage_key("collect", spec)
+    return stage_key("collect", spec)
+
+
+def partition_key(cfg: RunConfig, collected_key: str) -> str:
+    """Cache key of the partition stage: classifier, thresholds, seed, device and the dataset."""
+    spec = {
+        "classifier": _config_dict(cfg.classifier),
+        "thresholds": _config_dict(cfg.thresholds),
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
+    if cfg.classifier.name != "drn":
+        spec["classifier"].pop("drn")
+    return stage_key("partition", spec, {"collect": collected_key})
+
+
+def plan_key(cfg: RunConfig, partitioned_key: str) -> str:
+    """Cache key of the plan stage: planning settings, T_c (acting), seed and the partition."""
+    spec = {"plan": _config_dict(cfg.plan), "tc": cfg.thresholds.tc, "seed": cfg.seed}
+    return stage_key("plan", spec, {"partition": partitioned_key})
+
+
+def check_cached_inputs(cfg: RunConfig, cache: StageCache) -> None:
+    """Before any compute: a stage left out of ``stages`` whose output a selected stage needs
+    must already be cached."""
+    stages = set(cfg.stages)
+    key = collect_key(cfg)
+    if stages - {"collect"}:
+        require_cached("collect", cache, key, "collect" in stages)
+    key = partition_key(cfg, key)
+    if stages & {"plan", "transfer"}:
+        require_cached("partition", cache, key, "partition" in stages)
+
+
+def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> StageResult:
+    """Collect experience (random, mixed or DQN) and keep the last ``collect.last_n`` transitions."""
+    key = collect_key(cfg)
     require_cached("collect", cache, key, allowed)
 
     def compute(out: Path) -> None:
@@ -232,6 +266,7 @@ def collect_series(result: StageResult) -> dict[str, list[float]]:
 # ----------------------------------------------------------------------------- partition
 def make_classifier_factory(cfg: RunConfig, env: Any):
     """A zero-argument factory of fresh classifiers (OPI trains a new one every iteration)."""
+
     from opi_runner import classifiers
 
     num_actions = int(env.action_space.n)
@@ -239,28 +274,19 @@ def make_classifier_factory(cfg: RunConfig, env: Any):
         return lambda: classifiers.DecisionTreeBlockClassifier(num_actions, observation_space=env.observation_space)
     if cfg.classifier.name == "knn":
         return lambda: classifiers.NearestNeighbourBlockClassifier(num_actions, observation_space=env.observation_space)
-    image = env.observation_space["image"] if hasattr(env.observation_space, "spaces") else None
-    if image is None:
+    if not isinstance(env.observation_space, gym.spaces.Dict) or "image" not in env.observation_space.spaces:
         raise ConfigError(f"classifier=drn needs an image observation (the pucks world); env={cfg.env.name} has none")
     d = cfg.classifier.drn
     return lambda: classifiers.DRNBlockClassifier(
-        image_size=int(image.shape[-1]), steps=d.steps, batch_size=d.batch_size,
-        learning_rate=d.learning_rate, weight_decay=d.weight_decay, width=d.width,
-        eval_every=d.eval_every, device=cfg.device,
+        filters=d.width, steps=d.steps, batch_size=d.batch_size, learning_rate=d.learning_rate,
+        weight_decay=d.weight_decay, eval_every=d.eval_every, predict_batch_size=cfg.classifier.projection_batch_size,
+        device=cfg.device, verbose=show_progress(),
     )
 
 
 def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, allowed: bool = True) -> StageResult:
     """Online Partition Iteration on the collected dataset."""
-    spec = {
-        "classifier": _config_dict(cfg.classifier),
-        "thresholds": _config_dict(cfg.thresholds),
-        "seed": cfg.seed,
-        "device": cfg.device,
-    }
-    if cfg.classifier.name != "drn":
-        spec["classifier"].pop("drn")
-    key = stage_key("partition", spec, {"collect": collected.key})
+    key = partition_key(cfg, collected.key)
     require_cached("partition", cache, key, allowed)
 
     def compute(out: Path) -> None:
@@ -288,3 +314,90 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
 def load_partition(result: StageResult):
     with open(result.path / "partition.pkl", "rb") as fh:
         return pickle.load(fh)
+
+
+def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: Any) -> dict[str, float]:
+    """Blocks found, and agreement with the exact minimal partition or the ground truth."""
+    from opi_runner.experience import TransitionStore
+    from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
+
+    metrics = {
+        "partition/num_blocks": float(result.num_blocks),
+        "partition/num_state_blocks": float(result.num_state_blocks),
+        "partition/iterations": float(len(result.trace)),
+        "partition/converged": float(result.converged),
+    }
+    last = result.trace[-1] if result.trace else {}
+    for name, value in last.items():
+        if name not in ("iteration", "num_blocks", "num_state_blocks") and isinstance(value, (int, float)):
+            metrics[f"partition/{name}"] = float(value)
+    store = TransitionStore.load(collected.path / "dataset.npz")
+    model = exact_model_for(cfg.env, env)
+    reference = None
+    if model is not None:
+        exact = minimal_partition(model)
+        metrics["partition/minimal_blocks"] = float(exact.num_blocks)
+        metrics["partition/minimal_state_blocks"] = float(exact.num_state_blocks)
+        reference = store_pair_labels(store, model, exact)
+    elif store.labels is not None and np.all(store.labels >= 0):
+        reference = store.labels
+    if reference is not None:
+        scores = score_partition(result.block_labels, reference)
+        metrics["partition/ari"] = scores["ari"]
+        metrics["partition/nmi"] = scores["nmi"]
+        metrics["partition/purity"] = scores["purity"]
+        metrics["partition/reference_blocks_visited"] = float(scores["reference_blocks"])
+    return metrics
+
+
+class StartRecorder(gym.Wrapper):
+    """Remembers the first observation of every episode (to score against exact optima)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.starts: list[Any] = []
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self.starts.append(obs)
+        return obs, info
+
+
+def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> StageResult:
+    """Quotient MDP, value iteration, and evaluation episodes in the real env."""
+    key = plan_key(cfg, partitioned.key)
+
+    def compute(out: Path) -> None:
+        from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+
+        result = load_partition(partitioned)
+        quotient = QuotientMDP.from_partition(result)
+        q_values = quotient.value_iteration(gamma=cfg.plan.gamma)
+        env = StartRecorder(make_env(cfg.env))
+        policy = QuotientPolicy(
+            quotient, result.classifier, tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), q_values=q_values
+        )
+        evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=show_progress())
+        metrics = {
+            "plan/mean_episode_reward": float(evaluation.mean_reward),
+            "plan/success_rate": float(evaluation.success_rate),
+            "plan/mean_episode_length": float(np.mean(evaluation.episode_lengths)),
+            "plan/abstract_states": float(quotient.num_states),
+            "plan/abstract_actions": float(quotient.num_abstract_actions),
+        }
+        model = exact_model_for(cfg.env, env)
+        if model is not None:
+            # The best return from the very start states the evaluation episodes had.
+            starts = model.state_indices(obs_stack(env.starts[: cfg.plan.episodes]))
+            metrics["plan/optimal_episode_reward"] = float(model.optimal_values()[starts].mean())
+        env.close()
+        (out / "metrics.json").write_text(json.dumps(metrics))
+        (out / "episodes.json").write_text(
+            json.dumps({"reward": list(map(float, evaluation.episode_rewards)), "length": list(map(int, evaluation.episode_lengths))})
+        )
+        with open(out / "quotient.pkl", "wb") as fh:
+            pickle.dump(quotient, fh)
+
+    path, cached = cache.get_or_compute(key, compute)
+    metrics = json.loads((path / "metrics.json").read_text())
+    return StageResult(key, path, cached, metrics)

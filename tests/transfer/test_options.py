@@ -1,0 +1,202 @@
+"""Options from a quotient MDP (termination, actions, one per abstract state) and their values."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import opi_runner  # noqa: F401  (registers the opi/ envs)
+from opi_runner.classifiers import StateActionClassifier
+from opi_runner.quotient import QuotientMDP
+from opi_runner.transfer.options import Option, OptionSet, OptionValues
+
+KW = {"num_cells": 2, "cell_size": 28}  # 56x56
+EMPTY, FULL, GOAL = 0, 1, 2  # abstract states of the hand-built stacking quotient
+PICK, MISS, STACK, GROUND = 0, 1, 2, 3  # its blocks
+
+
+class PixelOracle(StateActionClassifier):
+    """A stand-in for a trained classifier on the pucks world: a pixel showing a puck is
+    "pick" (empty hand) or "place on a stack" (full hand), any other pixel "miss" / "place on
+    the ground". Counts its calls."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.calls = 0
+
+    @property
+    def num_actions(self) -> int:
+        return self.size * self.size
+
+    def fit(self, states, actions, labels, num_blocks, *, seed):
+        raise NotImplementedError
+
+    def predict_proba(self, states, actions):
+        raise NotImplementedError
+
+    def predict_all_actions(self, states):
+        self.calls += 1
+        on_puck = states["image"].reshape(len(states["hand"]), -1) > 0
+        full = np.asarray(states["hand"]).reshape(-1, 1) == 1
+        blocks = np.where(full, np.where(on_puck, STACK, GROUND), np.where(on_puck, PICK, MISS))
+        return blocks.astype(np.int64), np.ones(blocks.shape, np.float32)
+
+
+def stacking_quotient() -> QuotientMDP:
+    """empty --pick--> full --place on a stack (+10)--> goal; miss and ground lead to empty."""
+    keys = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 0]], dtype=bool)
+    return QuotientMDP(keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY]))
+
+
+@pytest.fixture
+def options() -> tuple[OptionSet, PixelOracle]:
+    oracle = PixelOracle(56)
+    return OptionSet.from_quotient(stacking_quotient(), oracle, tc=0.5, rng=0), oracle
+
+
+# ------------------------------------------------------------------- option set
+def test_one_option_per_abstract_state_planning_toward_it(options) -> None:
+    option_set, _ = options
+    quotient = stacking_quotient()
+    assert len(option_set) == quotient.num_states
+    np.testing.assert_array_equal(option_set.targets, np.arange(quotient.num_states))
+    assert [o.targets_goal for o in option_set] == [False, False, True]
+    for option in option_set:
+        np.testing.assert_allclose(option.policy.q_values, quotient.plan_to(option.target))
+        assert option.policy.tc == 0.5
+
+
+# ------------------------------------------------------------------- termination
+def test_option_to_the_hand_full_state_picks_a_puck_and_stops_there(options) -> None:
+    option_set, _ = options
+    env = gym.make("opi/PucksStack3-v0", **KW)
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        option = option_set[FULL]
+        option.reset()
+        action = option.step(obs)
+        assert action is not None
+        assert obs["image"].reshape(-1)[action] > 0  # a pixel of a puck, as the oracle predicts
+        obs, *_, info = env.step(action)
+        assert info["action_succeeded"] and obs["hand"] == 1
+        assert option.terminated(obs) and option.step(obs) is None
+        assert option.steps_taken == 1
+
+
+def test_option_whose_target_holds_at_the_start_terminates_at_once(options) -> None:
+    option_set, _ = options
+    obs, _ = gym.make("opi/PucksStack3-v0", **KW).reset(seed=0)
+    option = option_set[EMPTY]
+    option.reset()
+    assert option.step(obs) is None and option.steps_taken == 0
+
+
+def test_option_to_the_source_goal_stops_after_a_goal_block_action(options) -> None:
+    # Target task stack 3: the source goal (a 2-stack) is not terminal there, and the oracle
+    # maps it to the hand-empty key; the option ends after its goal-leading placement.
+    option_set, _ = options
+    env = gym.make("opi/PucksStack3-v0", **KW)
+    obs, _ = env.reset(seed=3)
+    option = option_set[GOAL]
+    option.reset()
+    actions = []
+    while (action := option.step(obs)) is not None:
+        actions.append(action)
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not (terminated or truncated)
+    assert option.steps_taken == len(actions) == 2
+    assert obs["hand"] == 0 and max(env.unwrapped.get_layout().heights) == 2  # pick, then stack
+
+
+def test_max_length_stops_an_option(options) -> None:
+    _, oracle = options
+    quotient = stacking_quotient()
+    option = OptionSet.from_quotient(quotient, oracle, rng=0, max_length=1)[GOAL]
+    env = gym.make("opi/PucksStack3-v0", **KW)
+    obs, _ = env.reset(seed=0)
+    option.reset()
+    obs, *_ = env.step(option.step(obs))
+    assert obs["hand"] == 1 and option.step(obs) is None  # stopped before its placement
+    option.reset()
+    assert option.steps_taken == 0
+
+
+def test_one_classifier_call_per_option_step(options) -> None:
+    option_set, oracle = options
+    obs, _ = gym.make("opi/PucksStack3-v0", **KW).reset(seed=0)
+    option = option_set[FULL]
+    option.reset()
+    option.step(obs)  # termination test, action, its block: one forward pass
+    assert oracle.calls == 1
+    obs2 = {"image": obs["image"] * 2, "hand": obs["hand"]}
+    option_set[GOAL].reset()
+    option_set[GOAL].step(obs2)
+    assert oracle.calls == 2  # a new state is predicted again
+
+
+def test_option_rejects_bad_parameters(options) -> None:
+    option_set, _ = options
+    policy = option_set[0].policy
+    with pytest.raises(ValueError, match="target must be in"):
+        Option(3, policy)
+    with pytest.raises(ValueError, match="max_length must be"):
+        Option(0, policy, max_length=0)
+
+
+# ------------------------------------------------------------------- option values
+def test_discounted_return_and_monte_carlo_update() -> None:
+    values = OptionValues(2, alpha=0.1, epsilon=0.1, gamma=0.9, rng=0)
+    assert values.no_option == 2 and values.values.shape == (3,)
+    g = values.discounted_return([0.0, 0.0, 10.0])
+    assert g == pytest.approx(10 * 0.9**2)
+    assert values.update(1, g) == pytest.approx(0.1 * g)
+    assert values.update(1, 0.0) == pytest.approx(0.9 * 0.1 * g)
+    assert values.update(2, 5.0) == pytest.approx(0.5)
+    np.testing.assert_allclose(values.values, [0.0, 0.09 * g, 0.5])
+    np.testing.assert_array_equal(values.counts, [0, 2, 1])
+    with pytest.raises(ValueError, match="choice must be in"):
+        values.update(3, 1.0)
+
+
+def test_greedy_choice_and_random_ties() -> None:
+    greedy = OptionValues(3, epsilon=0.0, rng=1)
+    assert {greedy.choose() for _ in range(200)} == {0, 1, 2, 3}  # all tied at 0
+    greedy.values[:] = [0.0, 2.0, 2.0, -1.0]
+    assert {greedy.choose() for _ in range(200)} == {1, 2}
+    greedy.values[2] = 1.0
+    assert {greedy.choose() for _ in range(50)} == {1}
+
+
+def test_epsilon_greedy_explores_at_rate_epsilon() -> None:
+    n, draws, epsilon = 4, 20_000, 0.1
+    values = OptionValues(n, epsilon=epsilon, rng=2)
+    values.values[3] = 1.0
+    counts = np.bincount([values.choose() for _ in range(draws)], minlength=n + 1)
+    # Greedy index 3 gets 1 - eps + eps / (n + 1); every other one eps / (n + 1).
+    expected = np.full(n + 1, epsilon / (n + 1))
+    expected[3] += 1 - epsilon
+    np.testing.assert_allclose(counts / draws, expected, atol=4 * np.sqrt(0.1 / draws))
+
+
+def test_choices_are_seeded() -> None:
+    def run(seed: int) -> list[int]:
+        values = OptionValues(5, epsilon=0.5, rng=seed)
+        return [values.choose() for _ in range(100)]
+
+    assert run(7) == run(7)
+    assert run(7) != run(8)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num_options": -1}, "num_options"),
+        ({"num_options": 2, "alpha": 0.0}, "alpha"),
+        ({"num_options": 2, "epsilon": 1.5}, "epsilon"),
+        ({"num_options": 2, "gamma": -0.1}, "gamma"),
+    ],
+)
+def test_option_values_reject_bad_parameters(kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        OptionValues(**kwargs)
