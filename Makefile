@@ -8,7 +8,7 @@ TORCH_VERSION := 2.13.0
 SCALE ?= small
 PYTEST_ARGS ?=
 
-.PHONY: install run test bench ui clean help
+.PHONY: install run test bench ui clean help reproduce-fig3
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -16,6 +16,7 @@ help:
 	@echo "make test      the whole test suite"
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
+	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
 
 install: $(STAMP)
 
@@ -38,9 +39,13 @@ bench: install
 	$(PY) bench/bench_opi.py
 	$(PY) bench/bench_drn.py
 	$(PY) bench/bench_dqn.py
+	$(PY) -m opi_runner.pipeline.fig3 --scale paper --out .cache/bench-fig3
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+
+reproduce-fig3: install
+	$(PY) -m opi_runner.pipeline.fig3 --scale $(SCALE) --out results
 
 clean:
 	rm -rf outputs multirun .cache .pytest_cache

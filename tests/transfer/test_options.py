@@ -46,7 +46,9 @@ class PixelOracle(StateActionClassifier):
 def stacking_quotient() -> QuotientMDP:
     """empty --pick--> full --place on a stack (+10)--> goal; miss and ground lead to empty."""
     keys = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 0]], dtype=bool)
-    return QuotientMDP(keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY]))
+    return QuotientMDP(
+        keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY])
+    )
 
 
 @pytest.fixture

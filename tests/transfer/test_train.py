@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
 
 import opi_runner  # noqa: F401  (registers the opi/ envs)
@@ -63,7 +64,9 @@ class PixelOracle(StateActionClassifier):
 
 def stacking_quotient() -> QuotientMDP:
     keys = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 0]], dtype=bool)
-    return QuotientMDP(keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY]))
+    return QuotientMDP(
+        keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY])
+    )
 
 
 def oracle_run(env_id=STACK3, config=NO_UPDATES, steps=200, seed=0, **kwargs):
@@ -130,7 +133,9 @@ def test_option_values_are_the_monte_carlo_estimates_of_the_episode_returns() ->
         rewards[-1] = 10.0 if success else 0.0
         replay.update(choice, replay.discounted_return(rewards))
     np.testing.assert_allclose(result.option_values, replay.values)
-    np.testing.assert_allclose(model.episode_discounted_returns, 10 * 0.9 ** (result.episode_lengths - 1) * result.episode_successes)
+    np.testing.assert_allclose(
+        model.episode_discounted_returns, 10 * 0.9 ** (result.episode_lengths - 1) * result.episode_successes
+    )
     # The goal option of the source (a 2-stack) solves stack 2 and becomes the greedy choice.
     assert int(np.argmax(result.option_values)) == GOAL
 
@@ -158,6 +163,16 @@ def test_options_agent_follows_the_baseline_epsilon_schedule() -> None:
     np.testing.assert_array_equal(options.epsilon, baseline.epsilon)
     np.testing.assert_array_equal(options.epsilon_step, np.arange(1, 151))
     assert options.epsilon[-1] == pytest.approx(NO_UPDATES.exploration_final_eps)
+
+
+def test_options_agent_saves_as_a_plain_dqn(tmp_path) -> None:
+    model = oracle_run(steps=40).model
+    model.save(tmp_path / "dqn.zip")  # the options (source classifier) are left out
+    loaded = DQN.load(tmp_path / "dqn.zip", device="cpu")
+    assert type(loaded) is DQN
+    obs = sample_observations(seed=9)
+    with th.no_grad():
+        assert th.equal(loaded.q_net(obs), model.q_net(obs))
 
 
 def test_same_seed_same_run() -> None:
@@ -200,10 +215,10 @@ def test_share_weights_starts_from_the_source_q_values(source_dqn) -> None:
 
 
 def test_baseline_trains_and_records_episodes() -> None:
-    result = train_on_target("baseline", STACK2, KW, FEW_UPDATES, 100, 0, device="cpu")
+    result = train_on_target("baseline", STACK2, KW, FEW_UPDATES, 96, 0, device="cpu")  # 12 rollouts of 8
     assert result.model._n_updates > 0 and len(result.loss) == len(result.loss_step) > 0
     np.testing.assert_array_equal(result.episode_end_steps, np.cumsum(result.episode_lengths))
-    assert result.num_timesteps == 100 and len(result.epsilon) == 100
+    assert result.num_timesteps == 96 and len(result.epsilon) == 96
 
 
 def test_source_weights_of_another_network_are_refused(source_dqn, tmp_path) -> None:
@@ -213,7 +228,7 @@ def test_source_weights_of_another_network_are_refused(source_dqn, tmp_path) -> 
     with pytest.raises(ValueError, match="conv_layers"):
         load_source_weights(model, path)
     bigger = make_dqn(make_vec_env(STACK3, n_envs=1, seed=0), NO_UPDATES, seed=0, device="cpu")  # 112x112
-    with pytest.raises(ValueError, match="observation space"):
+    with pytest.raises(ValueError, match="observation shapes"):
         load_source_weights(bigger, path)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import sys
 import time
 from pathlib import Path
@@ -40,8 +41,6 @@ def one_run(run: int, total_steps: int, rebuild_every: int) -> dict:
 
     import opi_runner  # noqa: F401
     from opi_runner.classifiers import DecisionTreeBlockClassifier
-    from opi_runner.envs.blocks_world import blocks_world_exact_model
-    from opi_runner.homomorphism import minimal_partition
     from opi_runner.online import run_online_abstraction
     from opi_runner.opi import OPIConfig
 
@@ -53,13 +52,22 @@ def one_run(run: int, total_steps: int, rebuild_every: int) -> dict:
         env, lambda: DecisionTreeBlockClassifier(16, observation_space=env.observation_space),
         config, total_steps=total_steps, rebuild_every=rebuild_every, seed=run,
     )
-    model = blocks_world_exact_model(position, height)
+    minimal_blocks, optimal = task_reference(position, height)
     return {
         "run": run, "goal_position": position, "goal_height": height, "rewards": result.rewards,
         "num_blocks": result.num_blocks, "rebuild_steps": result.rebuild_steps,
-        "minimal_blocks": minimal_partition(model).num_blocks,
-        "optimal_reward_per_step": optimal_reward_per_step(position, height),
+        "minimal_blocks": minimal_blocks, "optimal_reward_per_step": optimal,
     }
+
+
+@functools.lru_cache(maxsize=None)
+def task_reference(goal_position: int, goal_height: int) -> tuple[int, float]:
+    """Exact minimal block count and optimal reward per step of a task (12 tasks, 100 runs)."""
+    from opi_runner.envs.blocks_world import blocks_world_exact_model
+    from opi_runner.homomorphism import minimal_partition
+
+    model = blocks_world_exact_model(goal_position, goal_height)
+    return minimal_partition(model).num_blocks, optimal_reward_per_step(goal_position, goal_height)
 
 
 def optimal_reward_per_step(goal_position: int, goal_height: int, samples: int = 20_000, seed: int = 12345) -> float:
@@ -88,9 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     spec = SCALES[args.scale]
     from joblib import Parallel, delayed
 
+    # By module path, so workers import it (and share its per-task cache) even under `python -m`.
+    from opi_runner.pipeline.fig3 import one_run as run_one
+
     started = time.time()
     runs = Parallel(n_jobs=args.jobs)(
-        delayed(one_run)(run, spec["total_steps"], spec["rebuild_every"]) for run in range(spec["runs"])
+        delayed(run_one)(run, spec["total_steps"], spec["rebuild_every"]) for run in range(spec["runs"])
     )
     seconds = time.time() - started
     args.out.mkdir(parents=True, exist_ok=True)

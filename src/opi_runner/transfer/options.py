@@ -66,8 +66,10 @@ class _LastPredictionCache(StateActionClassifier):
 
     def predict_all_actions(self, states: Observations) -> tuple[np.ndarray, np.ndarray]:
         if self._answer is None or self._states is None or not _same_batch(states, self._states):
-            copied = {k: np.array(v, copy=True) for k, v in states.items()} if isinstance(states, dict) else np.array(
-                states, copy=True
+            copied = (
+                {k: np.array(v, copy=True) for k, v in states.items()}
+                if isinstance(states, dict)
+                else np.array(states, copy=True)
             )
             self._answer = self.classifier.predict_all_actions(states)
             self._states = copied

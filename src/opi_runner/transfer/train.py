@@ -151,8 +151,14 @@ class OptionsDQN(DQN):
         self._rewards: list[float] = []
         self._option_steps = 0
 
-    def _setup_learn(self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True,
-                     tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, BaseCallback]:
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: Any = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
         fresh = reset_num_timesteps or self._last_obs is None  # SB3 resets the env exactly then
         out = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if fresh:
@@ -183,8 +189,15 @@ class OptionsDQN(DQN):
         self.step_actors.append(-1)
         return super()._sample_action(learning_starts, action_noise, n_envs)
 
-    def _store_transition(self, replay_buffer: Any, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray,
-                          dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
+    def _store_transition(
+        self,
+        replay_buffer: Any,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         self._rewards.append(float(reward[0]))
         if dones[0]:
@@ -197,9 +210,25 @@ class OptionsDQN(DQN):
 
     def _excluded_save_params(self) -> list[str]:
         # A saved OptionsDQN is a plain DQN: the options hold the source classifier.
-        extra = ["option_set", "option_values", "episode_choices", "episode_option_steps",
-                 "episode_discounted_returns", "step_actors", "_active", "_rewards"]
+        extra = [
+            "option_set",
+            "option_values",
+            "episode_choices",
+            "episode_option_steps",
+            "episode_discounted_returns",
+            "step_actors",
+            "_active",
+            "_rewards",
+        ]
         return [*super()._excluded_save_params(), *extra]
+
+
+def _space_shapes(space: Any) -> dict[str, tuple[int, ...]] | None:
+    if space is None:
+        return None
+    if isinstance(space, spaces.Dict):
+        return {key: tuple(sub.shape or ()) for key, sub in space.spaces.items()}
+    return {"": tuple(space.shape or ())}
 
 
 def load_source_weights(model: DQN, path: str | Path) -> None:
@@ -208,8 +237,9 @@ def load_source_weights(model: DQN, path: str | Path) -> None:
     Only the weights: the optimizer state, the replay buffer and the exploration schedule of
     ``model`` stay as they are.
 
-    :raises ValueError: the file's network or observation space differs from ``model``'s (a
-        stride change keeps every weight shape, so the layer settings are compared too).
+    :raises ValueError: the file's network or observation shapes differ from ``model``'s (a
+        stride change keeps every weight shape, so the layer settings are compared too; the
+        observation bounds may differ, as the depth bound is the task's puck count).
     """
     data, params, _ = load_from_zip_file(path, device=model.device)
     if "policy" not in params:
@@ -219,9 +249,12 @@ def load_source_weights(model: DQN, path: str | Path) -> None:
         ours = getattr(model.policy, "conv_layers", None)
         if saved_layers is not None and ours is not None and tuple(map(tuple, saved_layers)) != tuple(map(tuple, ours)):
             raise ValueError(f"{path}: source DQN has conv_layers {saved_layers}, the target DQN {ours}")
-        saved_space = data.get("observation_space")
-        if saved_space is not None and saved_space != model.observation_space:
-            raise ValueError(f"{path}: source observation space {saved_space} differs from {model.observation_space}")
+        # Compare shapes only: the depth bound is the task's puck count (2-stack -> 3-stack is
+        # one of the paper's transfers), and the network does not depend on it.
+        saved_shapes = _space_shapes(data.get("observation_space"))
+        ours_shapes = _space_shapes(model.observation_space)
+        if saved_shapes is not None and saved_shapes != ours_shapes:
+            raise ValueError(f"{path}: source observation shapes {saved_shapes} differ from the target's {ours_shapes}")
     try:
         model.policy.load_state_dict(params["policy"])
     except RuntimeError as error:
@@ -303,7 +336,8 @@ class TransferResult:
     :ivar loss: see ``loss_step``; about 1 000 points at most.
     :ivar epsilon_step: env steps of the ``epsilon`` points.
     :ivar epsilon: the DQN's exploration rate at those steps.
-    :ivar num_timesteps: env steps done.
+    :ivar num_timesteps: env steps done (SB3 finishes its last rollout, so up to
+        ``train_freq - 1`` more than ``config.steps``).
     :ivar wall_seconds: time spent in ``learn``.
     :ivar model: the trained SB3 model.
     """
@@ -413,7 +447,9 @@ def train_on_target(
         if source_quotient is None or source_classifier is None:
             raise ValueError("train_on_target: method 'options' needs source_quotient and source_classifier")
         if dqn_config.n_envs != 1:
-            raise ValueError(f"train_on_target: method 'options' supports dqn_config.n_envs = 1 only, got {dqn_config.n_envs}")
+            raise ValueError(
+                f"train_on_target: method 'options' supports dqn_config.n_envs = 1 only, got {dqn_config.n_envs}"
+            )
         if not 0.0 <= source_tc <= 1.0:
             raise ValueError(f"train_on_target: source_tc must be in [0, 1], got {source_tc!r}")
     if method == "share_weights" and source_dqn_path is None:
@@ -437,11 +473,15 @@ def train_on_target(
         options_seed, values_seed = np.random.SeedSequence(seed).spawn(2)
         max_length = option_max_length if option_max_length is not None else _env_max_steps(vec_env)
         option_set = OptionSet.from_quotient(
-            source_quotient, source_classifier, tc=source_tc, rng=np.random.default_rng(options_seed),
+            source_quotient,
+            source_classifier,
+            tc=source_tc,
+            rng=np.random.default_rng(options_seed),
             max_length=max_length,
         )
-        values = OptionValues(len(option_set), option_alpha, option_epsilon, option_gamma,
-                              rng=np.random.default_rng(values_seed))
+        values = OptionValues(
+            len(option_set), option_alpha, option_epsilon, option_gamma, rng=np.random.default_rng(values_seed)
+        )
         model = OptionsDQN.from_dqn(model, option_set, values)
         option_targets = option_set.targets
 
