@@ -1,6 +1,8 @@
-# Thresholds that guard the DRN's projection on the pucks world (SPEC 8 findings).
-ta: 50
-tc: 0.95
+# Thresholds that guard the DRN's projection on the pucks world. T_c 0.9 / T_a 100 passed
+# scripts/pucks_stack2_drn.py on seeds 0-2; T_c 0.95 / T_a 50 failed seed 1 (phantom blocks up
+# to the cap: some holding states had no "place on the puck" pixel above 0.95).
+ta: 100
+tc: 0.9
 max_blocks: ${env.max_blocks}
 max_iterations: 20
 ta_counts: all

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -229,3 +231,11 @@ def test_learns_a_separable_labelling() -> None:
     for block in range(3):  # every block, not just the majority "outside" one
         assert np.mean(predicted[test_labels == block] == block) >= 0.85
     assert 0.0 < metrics["temperature"] and metrics["val_nll_calibrated"] <= metrics["val_nll"]
+
+
+def test_fitted_classifier_survives_pickling(fitted) -> None:
+    clf, states = fitted
+    copy = pickle.loads(pickle.dumps(clf))  # the pipeline caches the final classifier this way
+    few = {k: v[:3] for k, v in states.items()}
+    np.testing.assert_array_equal(copy.predict_all_actions(few)[0], clf.predict_all_actions(few)[0])
+    assert copy.temperature_ == clf.temperature_ and copy.num_actions == clf.num_actions

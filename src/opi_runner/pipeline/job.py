@@ -112,7 +112,7 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
 
 def _report(cfg: RunConfig, summary: dict[str, float], uri: str, experiment_id: str, run_id: str | None) -> None:
     """Print the result and where to look at it."""
-    lines = [f"{k:36s} {v:.4g}" for k, v in sorted(summary.items())]
+    lines = [f"{k:36s} {int(v) if float(v).is_integer() else round(v, 4)}" for k, v in sorted(summary.items())]
     print("\n".join(["", f"opi-runner: env={cfg.env.name} classifier={cfg.classifier.name} seed={cfg.seed}", *lines]))
     print(f"MLflow run {run_id} (experiment {experiment_id}) in {uri}")
     print(f"  look at it: make ui, then http://127.0.0.1:5000/#/experiments/{experiment_id}/runs/{run_id}")

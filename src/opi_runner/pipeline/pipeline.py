@@ -86,7 +86,8 @@ def _pictures(cfg: RunConfig, collected: StageResult, partitioned: StageResult, 
             size = state["image"].shape[-1]
             path = out_dir / f"partition_hand{hand}.png"
             viz.plot_pucks_partition(
-                state["image"][0, 0], hand, blocks[0].reshape(size, size), confidence[0].reshape(size, size), path=path
+                state["image"][0, 0], hand, blocks[0].reshape(size, size), confidence[0].reshape(size, size),
+                path=path, num_blocks=result.num_blocks,  # same colour per block in both pictures
             )
             tracker.log_artifact(path, "pictures")
 
