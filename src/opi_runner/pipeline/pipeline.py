@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import pickle
 from pathlib import Path
@@ -21,6 +22,7 @@ from opi_runner.pipeline.stages import (
     partition_metrics,
     partition_stage,
     plan_stage,
+    transfer_stage,
 )
 from opi_runner.pipeline.tracking import Tracker
 
@@ -31,16 +33,17 @@ def preflight(cfg: RunConfig) -> None:
     """Every check that needs no compute: envs build, choices fit together."""
     check_env(cfg.env)
     check_cached_inputs(cfg, StageCache(cfg.cache_dir))
-    if cfg.transfer.method != "none":
+    if cfg.transfer.method != "none" and "transfer" in cfg.stages:
         if cfg.transfer.source != cfg.env.name:
             raise ConfigError(
                 f"transfer={cfg.transfer.name} transfers from {cfg.transfer.source}, but env={cfg.env.name}; "
                 f"run it with env={cfg.transfer.source}"
             )
-        raise ConfigError(
-            f"transfer.method={cfg.transfer.method!r}: the transfer stage (options, baseline, share_weights) "
-            "is not in this version yet; use transfer=none"
-        )
+        if cfg.transfer.target_env is None:
+            raise ConfigError("transfer.target_env is missing; pick a pair, e.g. transfer=stack2_to_stack3")
+        check_env(cfg.transfer.target_env, key="transfer.target_env")
+        if cfg.transfer.method == "share_weights" and cfg.collect.name != "dqn":
+            raise ConfigError("transfer.method=share_weights starts from the source DQN's weights: use collect=dqn")
     pucks = cfg.env.id.startswith("opi/Pucks")
     if cfg.classifier.name == "drn" and not pucks:
         raise ConfigError(f"classifier=drn needs the pucks world's image observations; env={cfg.env.name} has none")
@@ -129,11 +132,25 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
         planned = plan_stage(cfg, cache, partitioned)
         cache_tags["opi.cache.plan"] = planned.key
         summary.update(planned.metrics)
+    transferred = None
     if "transfer" in stages and cfg.transfer.method != "none":
-        raise ConfigError("the transfer stage is not in this version yet; use transfer=none")  # preflight catches it
+        transferred = transfer_stage(cfg, cache, collected, partitioned)
+        cache_tags["opi.cache.transfer"] = transferred.key
+        summary.update(transferred.metrics)
+        series = json.loads((transferred.path / "series.json").read_text())
+        for name in ("episode_reward", "episode_length", "success"):
+            tracker.log_series(f"transfer/{name}", series["step"], series[name])
 
     tracker.set_tags(cache_tags)
     tracker.log_metrics(summary)
     if cfg.pictures and partitioned is not None:
         _pictures(cfg, collected, partitioned, planned, tracker, out_dir)
+    if cfg.pictures and transferred is not None:
+        from opi_runner import viz
+
+        series = json.loads((transferred.path / "series.json").read_text())
+        path = out_dir / "transfer_learning_curve.png"
+        viz.plot_learning_curve(series["step"], series["success"], path,
+                                title=f"{cfg.transfer.name}, {cfg.transfer.method}: success per episode")
+        tracker.log_artifact(path, "pictures")
     return summary

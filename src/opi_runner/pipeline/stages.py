@@ -157,6 +157,31 @@ def _mixed_policy(env: Any, succeed_prob: float):
     return policy
 
 
+def dqn_config(cfg: RunConfig, total_steps: int):
+    """The library's DQNConfig from ``collect.dqn`` (collection and transfer share it)."""
+    from opi_runner.dqn import DQNConfig
+
+    d = cfg.collect.dqn
+    return DQNConfig(
+        total_steps=total_steps,
+        optimizer=d.optimizer,
+        learning_rate=d.learning_rate,
+        momentum=d.momentum,
+        buffer_size=d.buffer_size,
+        batch_size=d.batch_size,
+        gamma=d.gamma,
+        learning_starts=d.learning_starts,
+        target_update_interval=d.target_update_interval,
+        train_freq=d.train_freq,
+        gradient_steps=d.gradient_steps,
+        exploration_initial_eps=d.exploration_initial_eps,
+        exploration_final_eps=d.exploration_final_eps,
+        exploration_steps=d.exploration_steps,
+        n_envs=d.n_envs,
+        second_stride=d.second_stride,
+    )
+
+
 def collect_key(cfg: RunConfig) -> str:
     """Cache key of the collect stage: the env, the collector (only its own settings) and the seed."""
     spec = {"env": _config_dict(cfg.env), "collect": _config_dict(cfg.collect), "seed": cfg.seed}
@@ -186,6 +211,18 @@ def plan_key(cfg: RunConfig, partitioned_key: str) -> str:
     return stage_key("plan", spec, {"partition": partitioned_key})
 
 
+def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> str:
+    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and the source."""
+    spec = {
+        "transfer": _config_dict(cfg.transfer),
+        "dqn": _config_dict(cfg.collect.dqn),
+        "tc": cfg.thresholds.tc,
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
+    return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
+
+
 def check_cached_inputs(cfg: RunConfig, cache: StageCache) -> None:
     """Before any compute: a stage left out of ``stages`` whose output a selected stage needs
     must already be cached."""
@@ -208,27 +245,9 @@ def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> St
 
         series: dict[str, list[float]] = {}
         if cfg.collect.name == "dqn":
-            from opi_runner.dqn import DQNConfig, collect_with_dqn
+            from opi_runner.dqn import collect_with_dqn
 
-            d = cfg.collect.dqn
-            dqn_cfg = DQNConfig(
-                total_steps=cfg.collect.steps,
-                optimizer=d.optimizer,
-                learning_rate=d.learning_rate,
-                momentum=d.momentum,
-                buffer_size=d.buffer_size,
-                batch_size=d.batch_size,
-                gamma=d.gamma,
-                learning_starts=d.learning_starts,
-                target_update_interval=d.target_update_interval,
-                train_freq=d.train_freq,
-                gradient_steps=d.gradient_steps,
-                exploration_initial_eps=d.exploration_initial_eps,
-                exploration_final_eps=d.exploration_final_eps,
-                exploration_steps=d.exploration_steps,
-                n_envs=d.n_envs,
-                second_stride=d.second_stride,
-            )
+            dqn_cfg = dqn_config(cfg, cfg.collect.steps)
             store, model, info = collect_with_dqn(
                 cfg.env.id, dict(cfg.env.kwargs), dqn_cfg, seed=cfg.seed,
                 last_n=cfg.collect.last_n, device=cfg.device, progress=show_progress(),
@@ -401,3 +420,37 @@ def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> S
     path, cached = cache.get_or_compute(key, compute)
     metrics = json.loads((path / "metrics.json").read_text())
     return StageResult(key, path, cached, metrics)
+
+
+def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, partitioned: StageResult) -> StageResult:
+    """Learn the target task with options from the source's quotient MDP, or a DQN baseline."""
+    key = transfer_key(cfg, collected.key, partitioned.key)
+    target = cfg.transfer.target_env
+    assert target is not None  # preflight checks it
+
+    def compute(out: Path) -> None:
+        from opi_runner.quotient import QuotientMDP
+        from opi_runner.transfer import train_on_target
+
+        result = load_partition(partitioned)
+        source_dqn = collected.path / "dqn.zip"
+        trained = train_on_target(
+            cfg.transfer.method, target.id, dict(target.kwargs), dqn_config(cfg, cfg.transfer.steps),
+            steps=cfg.transfer.steps, seed=cfg.seed,
+            source_quotient=QuotientMDP.from_partition(result), source_classifier=result.classifier,
+            source_tc=cfg.thresholds.tc, source_dqn_path=source_dqn if source_dqn.exists() else None,
+            device=cfg.device, progress=show_progress(),
+        )
+        metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
+        (out / "metrics.json").write_text(json.dumps(metrics))
+        series = {
+            "step": trained.episode_end_steps.tolist(),
+            "episode_reward": trained.episode_returns.tolist(),
+            "episode_length": trained.episode_lengths.tolist(),
+            "success": trained.episode_successes.astype(float).tolist(),
+            "option": trained.episode_options.tolist(),
+        }
+        (out / "series.json").write_text(json.dumps(series))
+
+    path, cached = cache.get_or_compute(key, compute)
+    return StageResult(key, path, cached, json.loads((path / "metrics.json").read_text()))

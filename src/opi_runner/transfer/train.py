@@ -133,6 +133,8 @@ class OptionsDQN(DQN):
             raise ValueError(
                 f"option_values has {option_values.num_options} options but option_set has {len(option_set)}"
             )
+        # Re-class rather than rebuild: make_dqn is the one place the DQN is configured and it
+        # takes no class argument; OptionsDQN adds no slots, so the swap is safe.
         model.__class__ = cls
         assert isinstance(model, OptionsDQN)
         model.option_set = option_set
