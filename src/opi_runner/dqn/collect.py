@@ -178,7 +178,47 @@ class _StepFlags(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-class _Recorder(BaseCallback):
+class TrainingSeriesRecorder(BaseCallback):
+    """Thinned training series of an SB3 DQN run: the loss averaged over blocks of ``every``
+    updates and epsilon sampled every ``every`` vectorised steps (MLflow logs each point).
+
+    Subclasses call :meth:`_record_epsilon` from their ``_on_step``.
+    """
+
+    def __init__(self, every: int) -> None:
+        super().__init__()
+        self.every = every
+        self.loss_step: list[int] = []
+        self.loss: list[float] = []
+        self.epsilon_step: list[int] = []
+        self.epsilon: list[float] = []
+        self._pending_loss: list[float] = []
+        self._updates_seen = 0
+
+    def _on_rollout_start(self) -> None:
+        self._read_loss()
+
+    def _on_training_end(self) -> None:
+        self._read_loss(flush=True)
+
+    def _read_loss(self, flush: bool = False) -> None:
+        # DQN.train() logs the mean loss of its gradient steps; it runs between rollouts.
+        if self.model._n_updates > self._updates_seen:
+            self._updates_seen = self.model._n_updates
+            self._pending_loss.append(float(self.model.logger.name_to_value["train/loss"]))
+        if self._pending_loss and (flush or len(self._pending_loss) >= self.every):
+            self.loss_step.append(self.model.num_timesteps)
+            self.loss.append(float(np.mean(self._pending_loss)))
+            self._pending_loss = []
+
+    def _record_epsilon(self) -> None:
+        if (self.n_calls - 1) % self.every == 0:
+            # SB3 moves the schedule on after the callbacks: this is the epsilon of this step.
+            self.epsilon_step.append(self.num_timesteps)
+            self.epsilon.append(float(self.model.exploration_schedule(self.model._current_progress_remaining)))
+
+
+class _Recorder(TrainingSeriesRecorder):
     """Records the last ``capacity`` transitions of every env step, plus training metrics.
 
     Transitions are kept in a ring of observations; a next observation is the following
@@ -189,9 +229,8 @@ class _Recorder(BaseCallback):
     """
 
     def __init__(self, capacity: int, every: int) -> None:
-        super().__init__()
+        super().__init__(every)
         self.capacity = capacity
-        self.every = every
         self.count = 0
         self.ring: dict[str, np.ndarray] | None = None
         self.terminal: dict[int, dict[str, np.ndarray]] = {}
@@ -199,12 +238,6 @@ class _Recorder(BaseCallback):
         self.episode_reward: list[float] = []
         self.episode_length: list[int] = []
         self.episode_success: list[bool] = []
-        self.loss_step: list[int] = []
-        self.loss: list[float] = []
-        self.epsilon_step: list[int] = []
-        self.epsilon: list[float] = []
-        self._pending_loss: list[float] = []
-        self._updates_seen = 0
 
     def _init_callback(self) -> None:
         n = self.training_env.num_envs
@@ -225,30 +258,11 @@ class _Recorder(BaseCallback):
         )
         self.any_label = False
 
-    def _on_rollout_start(self) -> None:
-        self._read_loss()
-
-    def _on_training_end(self) -> None:
-        self._read_loss(flush=True)
-
-    def _read_loss(self, flush: bool = False) -> None:
-        # DQN.train() logs the mean loss of its gradient steps; it runs between rollouts.
-        if self.model._n_updates > self._updates_seen:
-            self._updates_seen = self.model._n_updates
-            self._pending_loss.append(float(self.model.logger.name_to_value["train/loss"]))
-        if self._pending_loss and (flush or len(self._pending_loss) >= self.every):
-            self.loss_step.append(self.model.num_timesteps)
-            self.loss.append(float(np.mean(self._pending_loss)))
-            self._pending_loss = []
-
     def _on_step(self) -> bool:
         assert self.ring is not None
         new_obs, infos = self.locals["new_obs"], self.locals["infos"]
         actions, rewards, dones = self.locals["actions"], self.locals["rewards"], self.locals["dones"]
-        if (self.n_calls - 1) % self.every == 0:
-            # SB3 moves the schedule on after this callback: this is the epsilon of this step.
-            self.epsilon_step.append(self.num_timesteps)
-            self.epsilon.append(float(self.model.exploration_schedule(self.model._current_progress_remaining)))
+        self._record_epsilon()
         for i in range(self.n_envs):
             slot = self.count % self.capacity
             self.terminal.pop(self.count - self.capacity, None)

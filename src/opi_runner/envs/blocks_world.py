@@ -35,7 +35,6 @@ import colorsys
 import functools
 import itertools
 import math
-import threading
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -45,6 +44,7 @@ import numpy as np
 from gymnasium import spaces
 
 from opi_runner.envs.exact_model import ExactModel
+from opi_runner.envs.tables import LazyTransitionTable, SharedTableViews, read_only
 
 STEP_REWARD = -1.0
 GOAL_REWARD = 100.0
@@ -160,12 +160,7 @@ def _parse_stacks(state: Any, num_blocks: int, num_positions: int) -> Stacks:
 _MAX_DRAW_TABLE = 20_000
 
 
-def _read_only(array: np.ndarray) -> np.ndarray:
-    array.flags.writeable = False
-    return array
-
-
-class _World:
+class _World(LazyTransitionTable[Stacks]):
     """The labelled configurations of one ``(num_blocks, num_positions)`` world met so far, and their moves.
 
     One instance per world size is shared by every env of that size (:func:`_world`), so that
@@ -178,58 +173,27 @@ class _World:
     """
 
     def __init__(self, num_blocks: int, num_positions: int) -> None:
+        super().__init__()
         self.num_blocks = num_blocks
         self.num_positions = num_positions
-        self.configs: list[Stacks] = []
-        self.index: dict[Stacks, int] = {}
+        self.configs = self.states  # the labelled configurations, by index
         self.focus: list[int] = []  # focus_position * num_blocks + focus_height
         self.features: list[np.ndarray] = []  # read-only features without colours
-        self.next: list[list[int] | None] = []
-        self.masks: list[np.ndarray | None] = []
         self._observations: dict[tuple[int, tuple[int, ...]], dict[int, np.ndarray]] = {}
         self._starts: dict[int, list[int] | None] = {}
-        self._lock = threading.RLock()  # growth only; lookups of complete entries need none
 
     def __reduce__(self) -> tuple:
         # Copies and pickles resolve to the shared table of the receiving process.
         return _world, (self.num_blocks, self.num_positions)
 
-    def add(self, stacks: Stacks) -> int:
-        """Index of a configuration, registering it when new."""
-        s = self.index.get(stacks)
-        if s is not None:
-            return s
-        with self._lock:
-            s = self.index.get(stacks)
-            if s is None:
-                p, h = _focus_at(stacks)
-                self.configs.append(stacks)
-                self.focus.append(p * self.num_blocks + h)
-                self.features.append(_read_only(blocks_world_features(stacks, self.num_blocks)))
-                self.next.append(None)
-                self.masks.append(None)
-                s = len(self.configs) - 1
-                self.index[stacks] = s  # last: a reader that finds the index finds the rest
-            return s
+    def _register(self, stacks: Stacks) -> None:
+        p, h = _focus_at(stacks)
+        self.focus.append(p * self.num_blocks + h)
+        self.features.append(read_only(blocks_world_features(stacks, self.num_blocks)))
 
-    def expand(self, s: int) -> list[int]:
-        """The next configuration of every action from configuration ``s``."""
-        with self._lock:
-            row = self.next[s]
-            if row is None:
-                stacks, P, N = self.configs[s], self.num_positions, self.num_blocks
-                row = [self.add(_move(stacks, a, P, N)) for a in range(P * P)]
-                self.masks[s] = _read_only(np.array([nxt != s for nxt in row]))
-                self.next[s] = row
-            return row
-
-    def mask(self, s: int) -> np.ndarray:
-        """Read-only ``(num_positions**2,)`` bool: the actions that change configuration ``s``."""
-        mask = self.masks[s]
-        if mask is None:
-            self.expand(s)
-            mask = self.masks[s]
-        return mask
+    def successors(self, stacks: Stacks) -> list[Stacks]:
+        P, N = self.num_positions, self.num_blocks
+        return [_move(stacks, a, P, N) for a in range(P * P)]
 
     def observations(self, num_colors: int, colors: tuple[int, ...] = ()) -> dict[int, np.ndarray]:
         """The read-only observations met so far under one colour assignment, by configuration."""
@@ -273,7 +237,7 @@ def _world(num_blocks: int, num_positions: int) -> _World:
     return _World(num_blocks, num_positions)
 
 
-class BlocksWorldEnv(gym.Env):
+class BlocksWorldEnv(SharedTableViews, gym.Env):
     """Move the focus block (block 0) to a goal position and height (Section 5.2 of the paper).
 
     :param goal_position: goal position of the focus block, in ``[0, num_positions)``.
@@ -441,16 +405,6 @@ class BlocksWorldEnv(gym.Env):
         else:
             self._observations = self._world.observations(self.num_distractor_colors, self._colors)
 
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        for name in self._TABLE_VIEWS:
-            state.pop(name, None)
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._bind_tables()
-
     def _empty_start(self) -> Stacks:
         # A placeholder state until the first reset: every block on position 0.
         return (tuple(range(self.num_blocks)),) + tuple(() for _ in range(self.num_positions - 1))
@@ -486,7 +440,7 @@ class BlocksWorldEnv(gym.Env):
         if self.num_distractor_colors > 0:
             hot = np.zeros((self.num_blocks, self.num_distractor_colors), dtype=np.float32)
             hot[np.arange(self.num_blocks), self._colors] = 1.0
-            obs = _read_only(np.concatenate((obs, hot.ravel())))
+            obs = read_only(np.concatenate((obs, hot.ravel())))
         self._observations[state] = obs
         return obs
 

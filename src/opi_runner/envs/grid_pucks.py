@@ -19,7 +19,6 @@ With 2 pucks on 4x4 cells the MDP has 152 states and its minimal quotient MDP ha
 from __future__ import annotations
 
 import functools
-import threading
 from collections import deque
 from itertools import combinations
 from math import comb
@@ -30,6 +29,7 @@ import numpy as np
 from gymnasium import spaces
 
 from opi_runner.envs.exact_model import ExactModel
+from opi_runner.envs.tables import LazyTransitionTable, SharedTableViews, read_only
 
 GOAL_REWARD = 10.0
 CELL_PIXELS = 28  # the reference renders 4 cells as 112x112 pixels
@@ -72,12 +72,7 @@ def _transition(counts: np.ndarray, hand: int, action: int) -> tuple[np.ndarray,
 _MAX_STARTS = 20_000
 
 
-def _read_only(array: np.ndarray) -> np.ndarray:
-    array.flags.writeable = False
-    return array
-
-
-class _Grid:
+class _Grid(LazyTransitionTable[tuple[int, ...]]):
     """The states of one ``(num_cells, num_pucks)`` grid met so far, and their transitions.
 
     One instance per grid is shared by every env of that grid (:func:`_grid`), so that stepping
@@ -89,16 +84,12 @@ class _Grid:
     """
 
     def __init__(self, num_cells: int, num_pucks: int) -> None:
+        super().__init__()
         self.num_cells = num_cells
         self.num_pucks = num_pucks
         self.num_grid = num_cells**2
-        self.states: list[tuple[int, ...]] = []
-        self.index: dict[tuple[int, ...], int] = {}
         self.goal: list[bool] = []
         self.observations: list[np.ndarray] = []
-        self.next: list[list[int] | None] = []
-        self.masks: list[np.ndarray | None] = []
-        self._lock = threading.RLock()  # growth only; lookups of complete entries need none
         # Every start (pucks on distinct cells, hand empty), in lexicographic order of the cells.
         self.starts: list[int] | None = None
         if comb(self.num_grid, num_pucks) <= _MAX_STARTS:
@@ -113,44 +104,17 @@ class _Grid:
         # Copies and pickles resolve to the shared table of the receiving process.
         return _grid, (self.num_cells, self.num_pucks)
 
-    def add(self, state: tuple[int, ...]) -> int:
-        """Index of a state (its observation as a tuple), registering it when new."""
-        s = self.index.get(state)
-        if s is not None:
-            return s
-        with self._lock:
-            s = self.index.get(state)
-            if s is None:
-                self.states.append(state)
-                self.goal.append(max(state[:-1]) == self.num_pucks)
-                self.observations.append(_read_only(np.array(state, dtype=np.int64)))
-                self.next.append(None)
-                self.masks.append(None)
-                s = len(self.states) - 1
-                self.index[state] = s  # last: a reader that finds the index finds the rest
-            return s
+    def _register(self, state: tuple[int, ...]) -> None:
+        self.goal.append(max(state[:-1]) == self.num_pucks)
+        self.observations.append(read_only(np.array(state, dtype=np.int64)))
 
-    def expand(self, s: int) -> list[int]:
-        """The next state of every action from state ``s``."""
-        with self._lock:
-            row = self.next[s]
-            if row is None:
-                counts, hand = np.array(self.states[s][:-1], dtype=np.int64), self.states[s][-1]
-                row = []
-                for action in range(self.num_grid):
-                    next_counts, next_hand = _transition(counts, hand, action)
-                    row.append(self.add((*next_counts.tolist(), next_hand)))
-                self.masks[s] = _read_only(np.array([nxt != s for nxt in row]))
-                self.next[s] = row
-            return row
-
-    def mask(self, s: int) -> np.ndarray:
-        """Read-only ``(num_cells**2,)`` bool: the actions that change state ``s``."""
-        mask = self.masks[s]
-        if mask is None:
-            self.expand(s)
-            mask = self.masks[s]
-        return mask
+    def successors(self, state: tuple[int, ...]) -> list[tuple[int, ...]]:
+        counts, hand = np.array(state[:-1], dtype=np.int64), state[-1]
+        rows = []
+        for action in range(self.num_grid):
+            next_counts, next_hand = _transition(counts, hand, action)
+            rows.append((*next_counts.tolist(), next_hand))
+        return rows
 
 
 @functools.lru_cache(maxsize=None)
@@ -158,7 +122,7 @@ def _grid(num_cells: int, num_pucks: int) -> _Grid:
     return _Grid(num_cells, num_pucks)
 
 
-class GridPucksEnv(gym.Env):
+class GridPucksEnv(SharedTableViews, gym.Env):
     """Stack all pucks on one cell of a grid (Figure 1 of the paper).
 
     :param num_cells: grid side; the grid has ``num_cells**2`` cells and as many actions.
@@ -274,16 +238,6 @@ class GridPucksEnv(gym.Env):
         self._goal = self._grid.goal
         self._observations = self._grid.observations
         self._starts = self._grid.starts
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        for name in self._TABLE_VIEWS:
-            state.pop(name, None)
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._bind_tables()
 
     def _action_index(self, action: Any) -> int:
         """``action`` as an int, or ValueError (the slow path of :meth:`step`)."""

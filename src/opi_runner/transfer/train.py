@@ -38,7 +38,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from opi_runner.classifiers.base import StateActionClassifier
-from opi_runner.dqn.collect import DQNConfig, make_dqn
+from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
 from opi_runner.quotient import QuotientMDP
 from opi_runner.transfer.metrics import steps_to_success_rate
 from opi_runner.transfer.options import DEFAULT_MAX_LENGTH, Option, OptionSet, OptionValues
@@ -263,47 +263,21 @@ def load_source_weights(model: DQN, path: str | Path) -> None:
         raise ValueError(f"{path}: source DQN weights do not fit the target DQN: {error}") from error
 
 
-class _EpisodeRecorder(BaseCallback):
+class _EpisodeRecorder(TrainingSeriesRecorder):
     """Records every finished episode (Monitor's ``info["episode"]``) and thinned loss/epsilon."""
 
     def __init__(self, every: int) -> None:
-        super().__init__()
-        self.every = every
+        super().__init__(every)
         self.end_steps: list[int] = []
         self.returns: list[float] = []
         self.lengths: list[int] = []
         self.successes: list[bool] = []
-        self.loss_step: list[int] = []
-        self.loss: list[float] = []
-        self.epsilon_step: list[int] = []
-        self.epsilon: list[float] = []
-        self._pending_loss: list[float] = []
-        self._updates_seen = 0
 
     def _init_callback(self) -> None:
         self.n_envs = self.training_env.num_envs
 
-    def _on_rollout_start(self) -> None:
-        self._read_loss()
-
-    def _on_training_end(self) -> None:
-        self._read_loss(flush=True)
-
-    def _read_loss(self, flush: bool = False) -> None:
-        # DQN.train() logs its mean loss between rollouts; the logger is never dumped.
-        if self.model._n_updates > self._updates_seen:
-            self._updates_seen = self.model._n_updates
-            self._pending_loss.append(float(self.model.logger.name_to_value["train/loss"]))
-        if self._pending_loss and (flush or len(self._pending_loss) >= self.every):
-            self.loss_step.append(self.model.num_timesteps)
-            self.loss.append(float(np.mean(self._pending_loss)))
-            self._pending_loss = []
-
     def _on_step(self) -> bool:
-        if (self.n_calls - 1) % self.every == 0:
-            # SB3 moves the schedule on after the callbacks: this is the epsilon of this step.
-            self.epsilon_step.append(self.num_timesteps)
-            self.epsilon.append(float(self.model.exploration_schedule(self.model._current_progress_remaining)))
+        self._record_epsilon()
         rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
         for i in np.flatnonzero(dones):
             info = infos[i]
