@@ -6,9 +6,11 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TORCH_VERSION := 2.13.0
 SCALE ?= small
+# Extra Hydra overrides for reproduce-table1, e.g. OVERRIDES='hydra/launcher=joblib device=cuda'
+OVERRIDES ?=
 PYTEST_ARGS ?=
 
-.PHONY: install run test bench ui clean help reproduce-fig3
+.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -17,6 +19,8 @@ help:
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
+	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
+	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
 
 install: $(STAMP)
 
@@ -43,6 +47,13 @@ bench: install
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+
+# Table 1: 10 pairs x 3 methods x trials (10 at paper scale); resumable; a GPU job beyond smoke.
+reproduce-table1: install
+	$(PY) -m opi_runner.pipeline.table1 run --scale $(SCALE) --out results $(OVERRIDES)
+
+report-table1: install
+	$(PY) -m opi_runner.pipeline.table1 report --scale $(SCALE) --out results
 
 reproduce-fig3: install
 	$(PY) -m opi_runner.pipeline.fig3 --scale $(SCALE) --out results

@@ -60,21 +60,3 @@ def test_pucks_dqn_drn_end_to_end(runner) -> None:
     assert "partition/num_blocks" in m and "plan/mean_episode_reward" in m
     assert "partition/ari" in m  # scored against the ground-truth labels
 
-
-@pytest.mark.slow
-def test_transfer_methods_through_a_multirun(runner) -> None:
-    """The three Table 1 methods on one pair share the cached source stages."""
-    proc = runner("-m", "env=pucks_stack2", "collect=dqn", "classifier=drn", "thresholds=pucks", "scale=smoke",
-                  "transfer=stack2_to_stack3", "transfer.method=options,baseline,share_weights", "pictures=false")
-    kids = [r for r in runner.runs() if "mlflow.parentRunId" in r.data.tags]
-    assert sorted(k.data.params["transfer.method"] for k in kids) == ["baseline", "options", "share_weights"]
-    assert all(k.info.status == "FINISHED" for k in kids)
-    assert len({k.data.tags["opi.cache.partition"] for k in kids}) == 1  # one source for all methods
-    assert len({k.data.tags["opi.cache.transfer"] for k in kids}) == 3
-    for kid in kids:
-        m = kid.data.metrics
-        assert "transfer/steps_to_80pct" in m and m["transfer/episodes"] > 0
-        assert m["transfer/num_timesteps"] >= 300
-    options = next(k for k in kids if k.data.params["transfer.method"] == "options")
-    assert options.data.metrics["transfer/option_episode_share"] > 0
-    assert proc.returncode == 0
