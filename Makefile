@@ -10,7 +10,7 @@ SCALE ?= small
 OVERRIDES ?=
 PYTEST_ARGS ?=
 
-.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1
+.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -21,6 +21,7 @@ help:
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
 	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
+	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
 
 install: $(STAMP)
 
@@ -54,6 +55,13 @@ reproduce-table1: install
 
 report-table1: install
 	$(PY) -m opi_runner.pipeline.table1 report --scale $(SCALE) --out results
+
+# Figure 5: T_a x T_c grids (small: 2-puck stacking with mixed experience; paper: 3 tasks, DQN).
+reproduce-fig5: install
+	$(PY) -m opi_runner.pipeline.fig5 run --scale $(SCALE) --out results $(OVERRIDES)
+
+report-fig5: install
+	$(PY) -m opi_runner.pipeline.fig5 report --scale $(SCALE) --out results
 
 reproduce-fig3: install
 	$(PY) -m opi_runner.pipeline.fig3 --scale $(SCALE) --out results

@@ -1,0 +1,132 @@
+"""Figure 5: grid searches over T_a and T_c; y = mean episode reward of planning in the quotient MDP.
+
+    python -m opi_runner.pipeline.fig5 run --scale small      # the multiruns (resumable)
+    python -m opi_runner.pipeline.fig5 report --scale small   # fig5.csv and fig5.png from MLflow only
+
+``run`` launches one Hydra multirun per task into the MLflow experiment ``fig5-<scale>``
+(finished jobs are skipped on a rerun; one dataset per seed is collected and cached for the whole
+grid). ``report`` writes ``fig5.csv`` (every grid cell: mean and std over seeds) and
+``fig5.png``: the paper's two panels, reward against T_a (at each task's best T_c) and against
+T_c (at its best T_a), mean and std over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from opi_runner.pipeline.paths import project_root
+
+# Per scale: tasks, the grid, seeds and the collector. The paper's protocol (20 seeds, DQN
+# experience) is a GPU job; `small` uses the mixed-exploration collector so that a CPU can run
+# the 2-puck grid (a DQN update costs ~0.25 s on one CPU thread).
+GRIDS = {
+    "smoke": dict(tasks=["pucks_stack2"], ta=[0, 100], tc=[0.9], seeds=1, collect="mixed"),
+    "small": dict(tasks=["pucks_stack2"], ta=[0, 50, 100, 200], tc=[0.5, 0.9, 0.99], seeds=3, collect="mixed"),
+    "paper": dict(tasks=["pucks_stack3", "pucks_component3", "pucks_stairs3"], ta=[0, 25, 50, 100, 200],
+                  tc=[0.5, 0.9, 0.95, 0.99, 0.999], seeds=20, collect="dqn"),
+}
+
+
+def experiment_name(scale: str) -> str:
+    return f"fig5-{scale}"
+
+
+def run_grid(scale: str, extra: list[str]) -> int:
+    """One resumable multirun per task; returns the number of tasks whose multirun failed."""
+    grid, failed = GRIDS[scale], 0
+    for task in grid["tasks"]:
+        cmd = [sys.executable, str(project_root() / "run.py"), "-m", f"env={task}", f"collect={grid['collect']}",
+               "classifier=drn", "thresholds=pucks", f"scale={scale}", "stages=[collect,partition,plan]",
+               "pictures=false", "thresholds.ta=" + ",".join(map(str, grid["ta"])),
+               "thresholds.tc=" + ",".join(map(str, grid["tc"])), f"seed=range({grid['seeds']})",
+               f"tracking.experiment={experiment_name(scale)}", *extra]
+        print("+", " ".join(cmd[1:]), flush=True)
+        failed += subprocess.run(cmd, env={**os.environ, "OPI_PROJECT_ROOT": str(project_root())}).returncode != 0
+    return failed
+
+
+def runs_from_mlflow(uri: str, experiment: str) -> list[dict]:
+    """FINISHED planning runs: {"env", "ta", "tc", "reward"}."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise SystemExit(f"no MLflow experiment {experiment!r} in {uri}: run `fig5 run` first")
+    found = client.search_runs([exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000)
+    return [
+        {"env": r.data.params["env.name"], "ta": int(r.data.params["thresholds.ta"]),
+         "tc": float(r.data.params["thresholds.tc"]), "reward": r.data.metrics["plan/mean_episode_reward"]}
+        for r in found
+        if "plan/mean_episode_reward" in r.data.metrics
+    ]
+
+
+def grid_table(runs: list[dict]) -> dict[tuple[str, int, float], tuple[float, float, int]]:
+    """(env, ta, tc) -> (mean, std, seeds) of the planning reward."""
+    cells: dict[tuple[str, int, float], list[float]] = defaultdict(list)
+    for run in runs:
+        cells[(run["env"], run["ta"], run["tc"])].append(run["reward"])
+    return {k: (float(np.mean(v)), float(np.std(v)), len(v)) for k, v in sorted(cells.items())}
+
+
+def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]], out: Path, scale: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "fig5.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["env", "ta", "tc", "mean_reward", "std", "seeds"])
+        for (env, ta, tc), (mean, std, n) in table.items():
+            writer.writerow([env, ta, tc, f"{mean:.4f}", f"{std:.4f}", n])
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for env in sorted({k[0] for k in table}):
+        cells = {k[1:]: v for k, v in table.items() if k[0] == env}
+        best_ta, best_tc = max(cells, key=lambda k: cells[k][0])
+        for axis, key, fixed, label in ((ax, 0, best_tc, "T_c"), (bx, 1, best_ta, "T_a")):
+            xs = sorted({k[key] for k in cells if k[1 - key] == fixed})
+            ys = [cells[(x, fixed) if key == 0 else (fixed, x)] for x in xs]
+            axis.errorbar(xs, [y[0] for y in ys], yerr=[y[1] for y in ys], marker="o", capsize=3,
+                          label=f"{env.removeprefix('pucks_')} ({label}={fixed})")
+    ax.set(xlabel="block size threshold T_a", ylabel="mean episode reward of planning (max 10)", ylim=(-0.3, 10.5))
+    bx.set(xlabel="confidence threshold T_c")
+    for axis in (ax, bx):
+        axis.legend(fontsize=8)
+        axis.grid(alpha=0.3)
+    fig.suptitle(f"Figure 5 grid ({scale}): mean and std over seeds", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "fig5.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=("run", "report"))
+    parser.add_argument("--scale", choices=sorted(GRIDS), default="small")
+    parser.add_argument("--out", type=Path, default=project_root() / "results")
+    parser.add_argument("--tracking-uri", default=f"sqlite:///{project_root() / 'mlflow.db'}")
+    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every job, e.g. hydra/launcher=joblib")
+    args = parser.parse_intermixed_args(argv)
+    failed = 0
+    if args.command == "run":
+        failed = run_grid(args.scale, [*args.overrides, f"tracking.uri={args.tracking_uri}"])
+    table = grid_table(runs_from_mlflow(args.tracking_uri, experiment_name(args.scale)))
+    write_outputs(table, args.out, args.scale)
+    print(f"wrote {args.out}/fig5.csv and fig5.png ({len(table)} grid cells)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
