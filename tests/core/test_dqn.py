@@ -24,7 +24,6 @@ from opi_runner.dqn import (
 )
 from opi_runner.envs.pucks_world import PucksWorldEnv
 
-
 # Small pucks world for the SB3 runs: 32x32 with 4x4 Q-maps keeps a gradient step cheap.
 SMALL_ID = "opi/PucksStack2-v0"
 SMALL = {"num_cells": 2, "cell_size": 16, "radius_range": (5, 7)}

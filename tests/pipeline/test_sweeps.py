@@ -6,10 +6,9 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
-
-from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 

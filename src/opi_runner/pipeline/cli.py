@@ -39,3 +39,15 @@ def check_argv(argv: Sequence[str]) -> None:
     if hint:
         print(hint, file=sys.stderr)
         raise SystemExit(2)
+
+
+def launch_multirun(overrides: Sequence[str]) -> bool:
+    """``python run.py -m OVERRIDES`` in a subprocess (the report drivers' runs); True on success."""
+    import os
+    import subprocess
+
+    from opi_runner.pipeline.paths import ROOT_ENV, project_root
+
+    cmd = [sys.executable, str(project_root() / "run.py"), "-m", *overrides]
+    print("+", " ".join(cmd[1:]), flush=True)
+    return subprocess.run(cmd, env={**os.environ, ROOT_ENV: str(project_root())}).returncode == 0

@@ -14,15 +14,15 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
-import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from opi_runner.pipeline.cli import launch_multirun
 from opi_runner.pipeline.paths import project_root
+from opi_runner.pipeline.tracking import finished_runs
 
 # Per scale: tasks, the grid, seeds and the collector. The paper's protocol (20 seeds, DQN
 # experience) is a GPU job; `small` uses the mixed-exploration collector so that a CPU can run
@@ -43,25 +43,18 @@ def run_grid(scale: str, extra: list[str]) -> int:
     """One resumable multirun per task; returns the number of tasks whose multirun failed."""
     grid, failed = GRIDS[scale], 0
     for task in grid["tasks"]:
-        cmd = [sys.executable, str(project_root() / "run.py"), "-m", f"env={task}", f"collect={grid['collect']}",
-               "classifier=drn", "thresholds=pucks", f"scale={scale}", "stages=[collect,partition,plan]",
-               "pictures=false", "thresholds.ta=" + ",".join(map(str, grid["ta"])),
-               "thresholds.tc=" + ",".join(map(str, grid["tc"])), f"seed=range({grid['seeds']})",
-               f"tracking.experiment={experiment_name(scale)}", *extra]
-        print("+", " ".join(cmd[1:]), flush=True)
-        failed += subprocess.run(cmd, env={**os.environ, "OPI_PROJECT_ROOT": str(project_root())}).returncode != 0
+        failed += not launch_multirun([
+            f"env={task}", f"collect={grid['collect']}", "classifier=drn", "thresholds=pucks", f"scale={scale}",
+            "stages=[collect,partition,plan]", "pictures=false", "thresholds.ta=" + ",".join(map(str, grid["ta"])),
+            "thresholds.tc=" + ",".join(map(str, grid["tc"])), f"seed=range({grid['seeds']})",
+            f"tracking.experiment={experiment_name(scale)}", *extra,
+        ])
     return failed
 
 
 def runs_from_mlflow(uri: str, experiment: str) -> list[dict]:
     """FINISHED planning runs: {"env", "ta", "tc", "reward"}."""
-    import mlflow
-
-    client = mlflow.MlflowClient(uri)
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        raise SystemExit(f"no MLflow experiment {experiment!r} in {uri}: run `fig5 run` first")
-    found = client.search_runs([exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000)
+    found = finished_runs(uri, experiment, "run `fig5 run` first")
     return [
         {"env": r.data.params["env.name"], "ta": int(r.data.params["thresholds.ta"]),
          "tc": float(r.data.params["thresholds.tc"]), "reward": r.data.metrics["plan/mean_episode_reward"]}

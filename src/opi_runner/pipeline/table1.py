@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
-import subprocess
 import sys
 from collections import defaultdict
 from collections.abc import Iterable
@@ -26,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from opi_runner.pipeline.cli import launch_multirun
 from opi_runner.pipeline.paths import project_root
+from opi_runner.pipeline.tracking import finished_runs
 
 METHODS = ("options", "baseline", "share_weights")
 METHOD_TITLES = {"options": "Options", "baseline": "Baseline", "share_weights": "Share weights"}
@@ -108,13 +108,7 @@ def collect_cells(runs: Iterable[dict]) -> dict[str, dict[str, Cell]]:
 
 def runs_from_mlflow(uri: str, experiment: str) -> list[dict]:
     """The FINISHED transfer runs of an experiment, as collect_cells wants them."""
-    import mlflow
-
-    client = mlflow.MlflowClient(uri)
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        raise SystemExit(f"no MLflow experiment {experiment!r} in {uri}: run `table1 run` first")
-    found = client.search_runs([exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000)
+    found = finished_runs(uri, experiment, "run `table1 run` first")
     return [
         {
             "pair": r.data.params.get("transfer.name"),
@@ -174,11 +168,8 @@ def run_pairs(scale: str, trials: int, pairs: list[str], extra: list[str]) -> in
     failed = 0
     for pair in pairs:
         source = PAIRS[pair][0]
-        cmd = [sys.executable, str(project_root() / "run.py"), "-m", "+sweep=table1_methods", f"env={source}",
-               f"transfer={pair}", f"scale={scale}", f"seed=range({trials})",
-               f"tracking.experiment={experiment_name(scale)}", *extra]
-        print("+", " ".join(cmd[1:]), flush=True)
-        failed += subprocess.run(cmd, env={**os.environ, "OPI_PROJECT_ROOT": str(project_root())}).returncode != 0
+        failed += not launch_multirun(["+sweep=table1_methods", f"env={source}", f"transfer={pair}", f"scale={scale}",
+                                       f"seed=range({trials})", f"tracking.experiment={experiment_name(scale)}", *extra])
     return failed
 
 
