@@ -33,13 +33,7 @@ def small_env() -> PucksWorldEnv:
     return gym.make(SMALL_ID, **SMALL).unwrapped
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: the suite shares the CPU with other processes."""
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 FINE = conv_layers_with_output_stride(4)

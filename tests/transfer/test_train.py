@@ -10,9 +10,9 @@ import pytest
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
+from stacking import EMPTY, FULL, GOAL, PICK, STACK, PixelOracle, stacking_quotient  # noqa: F401
 
 import opi_runner  # noqa: F401  (registers the opi/ envs)
-from opi_runner.classifiers import StateActionClassifier
 from opi_runner.classifiers.drn import DRNBlockClassifier
 from opi_runner.dqn import DQNConfig, make_dqn
 from opi_runner.experience import collect_random
@@ -25,54 +25,19 @@ from opi_runner.transfer.train import OptionsDQN, TransferConfig, load_source_we
 KW = {"num_cells": 2, "cell_size": 28}  # 56x56 with the finer network (SPEC 8)
 SIZE = 56
 STACK2, STACK3 = "opi/PucksStack2-v0", "opi/PucksStack3-v0"
-EMPTY, FULL, GOAL = 0, 1, 2
-PICK, MISS, STACK, GROUND = 0, 1, 2, 3
 # No gradient step (learning_starts beyond the run): SB3 acts uniformly at random, cheaply.
 NO_UPDATES = DQNConfig(second_stride=1, optimizer="adam", learning_starts=100_000, buffer_size=1000)
 # A few cheap gradient steps.
 FEW_UPDATES = dataclasses.replace(NO_UPDATES, learning_starts=40, batch_size=8, train_freq=8, exploration_steps=200)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
-
-
-class PixelOracle(StateActionClassifier):
-    """A puck pixel is "pick" (empty hand) / "place on a stack" (full hand); any other pixel
-    "miss" / "place on the ground" (a stand-in for a trained classifier)."""
-
-    @property
-    def num_actions(self) -> int:
-        return SIZE * SIZE
-
-    def fit(self, states, actions, labels, num_blocks, *, seed):
-        raise NotImplementedError
-
-    def predict_proba(self, states, actions):
-        raise NotImplementedError
-
-    def predict_all_actions(self, states):
-        on_puck = states["image"].reshape(len(states["hand"]), -1) > 0
-        full = np.asarray(states["hand"]).reshape(-1, 1) == 1
-        blocks = np.where(full, np.where(on_puck, STACK, GROUND), np.where(on_puck, PICK, MISS))
-        return blocks.astype(np.int64), np.ones(blocks.shape, np.float32)
-
-
-def stacking_quotient() -> QuotientMDP:
-    keys = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 0]], dtype=bool)
-    return QuotientMDP(
-        keys, np.array([FULL, EMPTY, GOAL, EMPTY]), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY])
-    )
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def oracle_run(env_id=STACK3, config=NO_UPDATES, steps=200, seed=0, **kwargs):
     kwargs.setdefault("option_epsilon", 1.0)  # every option gets tried
     return train_on_target(
-        "options", env_id, KW, config, steps, seed, stacking_quotient(), PixelOracle(), 0.5, device="cpu", **kwargs
+        "options", env_id, KW, config, steps, seed, stacking_quotient(), PixelOracle(SIZE), 0.5, device="cpu", **kwargs
     )
 
 
@@ -258,10 +223,10 @@ def test_train_on_target_rejects_missing_or_mismatched_sources() -> None:
         train_on_target("share_weights", STACK3, KW, NO_UPDATES, 10, 0)
     with pytest.raises(ValueError, match="n_envs = 1"):
         train_on_target(
-            "options", STACK3, KW, dataclasses.replace(NO_UPDATES, n_envs=2), 10, 0, stacking_quotient(), PixelOracle()
+            "options", STACK3, KW, dataclasses.replace(NO_UPDATES, n_envs=2), 10, 0, stacking_quotient(), PixelOracle(SIZE)
         )
     with pytest.raises(ValueError, match="scores 3136 actions"):
-        train_on_target("options", STACK3, None, NO_UPDATES, 10, 0, stacking_quotient(), PixelOracle())  # 112x112
+        train_on_target("options", STACK3, None, NO_UPDATES, 10, 0, stacking_quotient(), PixelOracle(SIZE))  # 112x112
     with pytest.raises(ValueError, match="method must be one of"):
         train_on_target("dqn", STACK3, KW, NO_UPDATES, 10, 0)
 

@@ -12,7 +12,6 @@ T_c (at its best T_a), mean and std over seeds.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from collections import defaultdict
@@ -20,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.pipeline.cli import launch_multirun
-from opi_runner.pipeline.paths import project_root
+from opi_runner.pipeline.cli import launch_multirun, report_parser
 from opi_runner.pipeline.tracking import finished_runs
 
 # Per scale: tasks, the grid, seeds and the collector. The paper's protocol (20 seeds, DQN
@@ -105,13 +103,7 @@ def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=("run", "report"))
-    parser.add_argument("--scale", choices=sorted(GRIDS), default="small")
-    parser.add_argument("--out", type=Path, default=project_root() / "results")
-    parser.add_argument("--tracking-uri", default=f"sqlite:///{project_root() / 'mlflow.db'}")
-    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every job, e.g. hydra/launcher=joblib")
-    args = parser.parse_intermixed_args(argv)
+    args = report_parser(__doc__, GRIDS).parse_intermixed_args(argv)
     failed = 0
     if args.command == "run":
         failed = run_grid(args.scale, [*args.overrides, f"tracking.uri={args.tracking_uri}"])

@@ -13,7 +13,6 @@ against both baselines, and the paper's numbers beside ours.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import sys
@@ -24,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.pipeline.cli import launch_multirun
-from opi_runner.pipeline.paths import project_root
+from opi_runner.pipeline.cli import launch_multirun, report_parser
 from opi_runner.pipeline.tracking import finished_runs
 
 METHODS = ("options", "baseline", "share_weights")
@@ -174,14 +172,9 @@ def run_pairs(scale: str, trials: int, pairs: list[str], extra: list[str]) -> in
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=("run", "report"))
-    parser.add_argument("--scale", choices=sorted(TRIALS), default="small")
+    parser = report_parser(__doc__, TRIALS)
     parser.add_argument("--trials", type=int, default=None, help="trials per method (default: 10 paper, 5 small, 1 smoke)")
     parser.add_argument("--pairs", nargs="*", default=list(PAIRS), choices=list(PAIRS))
-    parser.add_argument("--out", type=Path, default=project_root() / "results")
-    parser.add_argument("--tracking-uri", default=f"sqlite:///{project_root() / 'mlflow.db'}")
-    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every job, e.g. hydra/launcher=joblib")
     args = parser.parse_intermixed_args(argv)
     failed = 0
     if args.command == "run":
