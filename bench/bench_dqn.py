@@ -7,10 +7,11 @@ stacking (so ``steps`` of them with one gradient step each, the paper's setting)
 filled replay buffer, ``model.train(gradient_steps=N, batch_size=32)`` is timed alone, and so
 is greedy action selection for one state. Scales:
 
-* 112x112, the paper's network (paper scale; the ``small`` DQN scale keeps this size and only
-  shortens budgets, SPEC 8, so its per-step rate is the same);
+* 112x112, the paper's network (paper scale);
 * 56x56 with the finer network (second conv stride 1, 14x14 maps), the size at which every
   puck stays reachable;
+* 56x56 with the slim network of ``scale=small`` (the finer network's output stride with fewer
+  and smaller filters, ``conf/scale/small.yaml``);
 * 56x56 with the paper's network, for comparison (cheap, but leaves pucks unreachable).
 
 torch runs on one thread (``torch.set_num_threads(1)``): on a shared 2-core machine more threads
@@ -25,15 +26,21 @@ import argparse
 import os
 import platform
 import time
+from pathlib import Path
 
 import torch as th
+from omegaconf import OmegaConf
 
 from opi_runner.dqn import DQNConfig, collect_with_dqn
 
+SMALL_SCALE = Path(__file__).resolve().parents[1] / "conf" / "scale" / "small.yaml"
+SLIM_LAYERS = tuple(tuple(layer) for layer in OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers)
+# (name, env kwargs, DQNConfig overrides)
 SCALES = (
-    ("112x112 paper net", {"num_cells": 4, "cell_size": 28}, 2),
-    ("56x56 finer net", {"num_cells": 4, "cell_size": 14}, 1),
-    ("56x56 paper net", {"num_cells": 4, "cell_size": 14}, 2),
+    ("112x112 paper net", {"num_cells": 4, "cell_size": 28}, {"second_stride": 2}),
+    ("56x56 finer net", {"num_cells": 4, "cell_size": 14}, {"second_stride": 1}),
+    ("56x56 slim net", {"num_cells": 4, "cell_size": 14}, {"conv_layers": SLIM_LAYERS}),
+    ("56x56 paper net", {"num_cells": 4, "cell_size": 14}, {"second_stride": 2}),
 )
 
 
@@ -55,8 +62,8 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     header = f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8}"
     print(f"{header} {'act ms':>8} {'(cpu)':>8}")
-    for name, env_kwargs, second_stride in SCALES:
-        config = DQNConfig(total_steps=60 + args.steps, second_stride=second_stride, optimizer="adam")
+    for name, env_kwargs, network in SCALES:
+        config = DQNConfig(total_steps=60 + args.steps, optimizer="adam", **network)
         result = {}
 
         def collect() -> None:

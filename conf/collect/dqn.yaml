@@ -20,3 +20,9 @@ dqn:
   exploration_steps: 40000
   n_envs: 1
   second_stride: 2
+  # null: the paper's layers (with second_stride); or [[filters, kernel, stride], ...].
+  conv_layers: null
+  # Collection only: probability that an exploratory action is a random state-changing action
+  # instead of a uniform pixel (0: the paper's uniform exploration; the transfer DQNs always
+  # explore uniformly).
+  explore_succeed_prob: 0.0

@@ -1,9 +1,11 @@
 # @package _global_
 # CPU, minutes per job, meaningful numbers (SPEC 8): pucks images of 56x56, a 16-filter DRN
-# with a short schedule, the DQN with the finer output map (second conv stride 1) so every
-# puck pixel can be a greedy action, and budgets of 10 000 steps (epsilon over 2 500).
-# A DQN update costs ~0.25 s on one CPU thread at 56x56 or 112x112 (make bench), so 10 000
-# steps take ~45 min; `collect.dqn.train_freq=4` updates 4x less often where that matters more.
+# with a short schedule, and a slimmer DQN. The paper's DQN costs ~0.25 s per update on one
+# CPU thread at 112x112, and so does its finer 56x56 variant (make bench); the slim network
+# below keeps the finer variant's output stride of 4 (14x14 Q-maps, every puck has a greedy
+# pixel: tests/pipeline/test_config.py) with fewer and smaller filters, ~6x cheaper (~40 ms).
+# It learns 2-puck stacking to 100% in ~2 000 steps. Budgets: 10 000 transfer steps, epsilon
+# over the first 2 500.
 scale:
   name: small
   pucks_cells: 2
@@ -12,6 +14,10 @@ plan:
 classifier:
   drn: {steps: 300, width: 16, eval_every: 50, batch_size: 64}
 collect:
-  dqn: {exploration_steps: 2500, buffer_size: 10000, second_stride: 1}
+  dqn:
+    exploration_steps: 2500
+    buffer_size: 10000
+    second_stride: 1
+    conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
 transfer:
   steps: 10000

@@ -10,6 +10,15 @@ classifier:
 collect:
   last_n: 20000
   # One update every 4 steps: CPU seconds, not learning, are what smoke needs.
-  dqn: {exploration_steps: 150, buffer_size: 1000, second_stride: 1, learning_starts: 60, train_freq: 4}
+  dqn:
+    exploration_steps: 150
+    buffer_size: 1000
+    second_stride: 1
+    learning_starts: 60
+    train_freq: 4
+    # In 200 uniform steps 3 pucks are almost never stacked, and OPI needs a rewarded transition.
+    explore_succeed_prob: 1.0
+    # The slim network of scale=small.
+    conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
 transfer:
   steps: 300

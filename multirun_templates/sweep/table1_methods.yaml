@@ -9,6 +9,9 @@ defaults:
   - override /thresholds: pucks
 
 pictures: false
+# Table 1 needs only the metric: a trial ends once it is reached.
+transfer:
+  stop_at_target: true
 hydra:
   sweeper:
     params:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -227,12 +229,21 @@ def test_saved_model_loads_with_the_same_q_values(tmp_path):
     model = make_dqn(env, config, seed=0, device="cpu")
     model.save(tmp_path / "dqn.zip")
     loaded = DQN.load(tmp_path / "dqn.zip", device="cpu")
-    assert loaded.policy.conv_layers == config.conv_layers
+    assert loaded.policy.conv_layers == config.network_layers()
     assert type(loaded.policy.optimizer) is th.optim.SGD
     obs, _ = env.reset(seed=1)
     tensor, _ = model.policy.obs_to_tensor(obs)
     with th.no_grad():
         th.testing.assert_close(loaded.q_net(tensor), model.q_net(tensor))
+
+
+def test_config_conv_layers_replace_the_papers():
+    layers = ((16, 8, 4), (32, 3, 1), (2, 1, 1))
+    config = DQNConfig(conv_layers=[list(layer) for layer in layers])  # lists, as from a YAML file
+    assert config.conv_layers == layers and config.network_layers() == layers
+    model = make_dqn(small_env(), config, seed=0, device="cpu")
+    assert model.policy.conv_layers == layers
+    assert DQNConfig(second_stride=1).network_layers() == FINE
 
 
 @pytest.mark.parametrize(("optimizer", "cls"), [("momentum", th.optim.SGD), ("adam", th.optim.Adam)])
@@ -246,8 +257,9 @@ def test_optimizer_choice(optimizer, cls):
 
 @pytest.mark.parametrize(
     "bad",
-    [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3),
-     dict(learning_starts=-1), dict(n_envs=0), dict(exploration_final_eps=2.0)],
+    [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3), dict(explore_succeed_prob=2.0),
+     dict(learning_starts=-1), dict(n_envs=0), dict(exploration_final_eps=2.0),
+     dict(conv_layers=((16, 8, 4), (3, 1, 1))), dict(conv_layers=((16, 8, 0), (2, 1, 1)))],
 )
 def test_invalid_config_raises(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
@@ -322,6 +334,18 @@ def test_collect_with_dqn_vectorised_envs():
     assert len(store) == 250
     _check_store(store, n_envs=2)
     assert metrics["num_timesteps"] == 300
+
+
+def test_guided_exploration_takes_state_changing_actions():
+    # Warm-up only: every action is exploratory, so with probability 1 every action succeeds,
+    # and a successful pick or place toggles the hand.
+    guided = DQNConfig(total_steps=120, learning_starts=1000, explore_succeed_prob=1.0)
+    runs = [collect_with_dqn(SMALL_ID, SMALL, guided, seed=3, last_n=120, device="cpu")[0] for _ in range(2)]
+    assert np.all(runs[0].next_observations["hand"] != runs[0].observations["hand"])
+    assert np.array_equal(runs[0].actions, runs[1].actions)  # seeded
+    uniform = collect_with_dqn(SMALL_ID, SMALL, replace(guided, explore_succeed_prob=0.0), seed=3, last_n=120,
+                               device="cpu")[0]
+    assert np.mean(uniform.next_observations["hand"] != uniform.observations["hand"]) < 0.5
 
 
 def test_collect_with_dqn_is_seeded():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
@@ -70,6 +71,8 @@ def test_scales_set_budgets() -> None:
         ("env.goal_position=4", "env.goal_position"),
         ("plan.episodes=0", "plan.episodes"),
         ("device=tpu", "device"),
+        ("collect.dqn.conv_layers=[[16,8,4],[3,1,1]]", "collect.dqn.conv_layers"),
+        ("collect.dqn.conv_layers=[[16,8,0],[2,1,1]]", "collect.dqn.conv_layers"),
     ],
 )
 def test_out_of_range_values_name_their_key(override: str, key: str) -> None:
@@ -98,3 +101,21 @@ def test_multirun_templates_compose(name: str, monkeypatch) -> None:
     with open_dict(cfg):
         del cfg["hydra"]
     load_config(cfg)
+
+
+@pytest.mark.parametrize("scale", ["smoke", "small", "paper"])
+def test_every_scales_dqn_has_a_greedy_pixel_on_every_puck(scale: str) -> None:
+    """SPEC 8: the Q-maps are upsampled, so only some pixels can be greedy; each scale's
+    network must still reach every puck of the image size that scale gives the env."""
+    from opi_runner.dqn.policy import FCNQNetwork, pucks_hit, reachable_action_mask
+    from opi_runner.envs.pucks_world import PucksWorldEnv
+    from opi_runner.pipeline.stages import dqn_config
+
+    cfg = compose_run("env=pucks_stack3", "collect=dqn", f"scale={scale}")
+    kwargs = dict(cfg.env.kwargs)
+    env = PucksWorldEnv(task="stack", num_pucks=3, num_cells=kwargs["num_cells"], cell_size=kwargs["cell_size"])
+    mask = reachable_action_mask(FCNQNetwork(env.size, dqn_config(cfg, 1).network_layers()))
+    for seed in range(100):
+        env.reset(seed=seed)
+        pucks = np.array([puck for stack in env.get_layout().stacks for puck in stack])
+        assert pucks_hit(mask, pucks[:, :2], pucks[:, 2]).all(), f"seed {seed}"

@@ -21,6 +21,21 @@ def test_grid_table_and_outputs(tmp_path) -> None:
     assert (tmp_path / "fig5.png").stat().st_size > 10_000
 
 
+def test_small_scale_runs_the_two_panels_and_paper_scale_the_grid() -> None:
+    small = fig5.GRIDS["small"]
+    assert fig5.sweeps(small) == [(small["ta"], [0.9]), ([100], small["tc"])]
+    paper = fig5.GRIDS["paper"]
+    assert fig5.sweeps(paper) == [(paper["ta"], paper["tc"])]
+
+
+def test_panels_at_fixed_thresholds(tmp_path) -> None:
+    runs = [{"env": "pucks_stack2", "ta": ta, "tc": tc, "reward": 10.0 - ta / 100}
+            for ta, tc in ((0, 0.9), (50, 0.9), (100, 0.9), (100, 0.5), (100, 0.99))]
+    fig5.write_outputs(fig5.grid_table(runs), tmp_path, "small", panels_at=(100, 0.9))
+    assert len(list(csv.DictReader(open(tmp_path / "fig5.csv")))) == 5
+    assert (tmp_path / "fig5.png").exists()
+
+
 @pytest.mark.slow
 def test_fig5_run_and_report_at_smoke(tmp_path) -> None:
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"

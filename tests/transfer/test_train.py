@@ -120,6 +120,19 @@ def test_episodes_and_the_metric_are_consistent() -> None:
     )
 
 
+def test_stop_at_target_ends_the_run_where_the_metric_is_reached() -> None:
+    full = oracle_run(env_id=STACK2, steps=300, option_epsilon=0.0, window=10, rate=0.8)
+    stopped = oracle_run(env_id=STACK2, steps=300, option_epsilon=0.0, window=10, rate=0.8, stop_at_target=True)
+    assert full.steps_to_80pct is not None and full.num_timesteps == 300
+    assert stopped.steps_to_80pct == full.steps_to_80pct  # same seed, same run up to the stop
+    assert stopped.num_timesteps == stopped.steps_to_80pct < 300
+    assert stopped.episode_end_steps[-1] == stopped.steps_to_80pct
+    # Never reached: the flag changes nothing.
+    never = oracle_run(env_id=STACK2, steps=120, option_epsilon=0.0, window=10, rate=1.0, stop_at_target=True,
+                       option_max_length=1)
+    assert never.steps_to_80pct is None and never.num_timesteps == 120
+
+
 def test_options_agent_follows_the_baseline_epsilon_schedule() -> None:
     config = dataclasses.replace(NO_UPDATES, exploration_steps=100)
     options = oracle_run(config=config, steps=150)

@@ -24,7 +24,7 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 
-from opi_runner.dqn.policy import ConvLayers, FCNDQNPolicy, conv_layers_with_output_stride
+from opi_runner.dqn.policy import ConvLayers, FCNDQNPolicy, conv_layers_with_output_stride, validate_conv_layers
 from opi_runner.experience import TransitionStore
 
 _OPTIMIZERS = ("momentum", "adam")
@@ -58,6 +58,12 @@ class DQNConfig:
         at 1/8 of the image), 1 the finer one (1/4) that a 56x56 image needs so that every
         puck has a greedy action (SPEC 8); see
         :func:`~opi_runner.dqn.policy.conv_layers_with_output_stride`.
+    :param conv_layers: the Q-network's (filters, kernel, stride) layers, replacing the paper's
+        (and ``second_stride``); None keeps them. The last layer must have 2 filters.
+    :param explore_succeed_prob: collection only: the probability that an exploratory action
+        (warm-up or epsilon) is a random state-changing action of the env instead of a uniform
+        pixel (:class:`GuidedExplorationDQN`). 0 is the paper's uniform exploration; a small
+        budget on 3-puck tasks, where uniform pixels rarely build a stack, needs more.
     :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
         vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
         per transition, and one epsilon draw decides for all envs of a step; the target
@@ -80,6 +86,8 @@ class DQNConfig:
     exploration_steps: int = 40_000
     max_grad_norm: float = 10.0
     second_stride: int = 2
+    conv_layers: ConvLayers | None = None
+    explore_succeed_prob: float = 0.0
     n_envs: int = 1
 
     def __post_init__(self) -> None:
@@ -106,18 +114,24 @@ class DQNConfig:
             raise ValueError(f"DQNConfig.optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError(f"DQNConfig.momentum must be in [0, 1), got {self.momentum!r}")
-        for name in ("exploration_initial_eps", "exploration_final_eps"):
+        for name in ("exploration_initial_eps", "exploration_final_eps", "explore_succeed_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"DQNConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not self.max_grad_norm > 0.0:
             raise ValueError(f"DQNConfig.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if self.second_stride not in (1, 2):
             raise ValueError(f"DQNConfig.second_stride must be 1 or 2, got {self.second_stride!r}")
+        if self.conv_layers is not None:
+            try:
+                layers = validate_conv_layers(self.conv_layers)
+            except ValueError as error:
+                raise ValueError(f"DQNConfig.{error}") from None
+            object.__setattr__(self, "conv_layers", layers)
 
-    @property
-    def conv_layers(self) -> ConvLayers:
-        """The Q-network's (filters, kernel, stride) layers for ``second_stride``."""
-        return conv_layers_with_output_stride(4 * self.second_stride)
+    def network_layers(self) -> ConvLayers:
+        """The Q-network's (filters, kernel, stride) layers: ``conv_layers``, or the paper's
+        with ``second_stride``."""
+        return self.conv_layers or conv_layers_with_output_stride(4 * self.second_stride)
 
     def policy_kwargs(self) -> dict[str, Any]:
         """``policy_kwargs`` for ``DQN(FCNDQNPolicy, ...)``: network layers and optimizer."""
@@ -126,21 +140,24 @@ class DQNConfig:
         else:
             optimizer_class, optimizer_kwargs = th.optim.Adam, {}
         return {
-            "conv_layers": self.conv_layers,
+            "conv_layers": self.network_layers(),
             "optimizer_class": optimizer_class,
             "optimizer_kwargs": optimizer_kwargs,
         }
 
 
-def make_dqn(env: Any, config: DQNConfig, seed: int | None = None, device: str = "auto") -> DQN:
+def make_dqn(
+    env: Any, config: DQNConfig, seed: int | None = None, device: str = "auto", dqn_class: type[DQN] = DQN
+) -> DQN:
     """An SB3 ``DQN`` with :class:`~opi_runner.dqn.policy.FCNDQNPolicy` set up from ``config``.
 
     :param env: a pucks-world env or SB3 ``VecEnv`` (Dict image + hand observation).
     :param config: hyperparameters.
     :param seed: seeds python, numpy, torch, the env and the action space (SB3 ``seed``).
     :param device: torch device, ``"auto"`` picks CUDA when available.
+    :param dqn_class: ``DQN`` or a subclass with the same constructor.
     """
-    return DQN(
+    return dqn_class(
         FCNDQNPolicy,
         env,
         learning_rate=config.learning_rate,
@@ -162,6 +179,37 @@ def make_dqn(env: Any, config: DQNConfig, seed: int | None = None, device: str =
         device=device,
         verbose=0,
     )
+
+
+class GuidedExplorationDQN(DQN):
+    """SB3's DQN whose exploratory actions (the warm-up's and epsilon's) are, with probability
+    ``succeed_prob``, a uniformly random state-changing action (the env's
+    ``successful_action_mask()``) instead of a uniform pixel; greedy actions are unchanged.
+
+    The epsilon draw is SB3's (one per vectorised step); the random numbers come from numpy's
+    global generator, which SB3 seeds, so a run is reproducible.
+    """
+
+    succeed_prob: float = 0.0
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        warm_up = self.num_timesteps < learning_starts
+        if not warm_up and np.random.rand() >= self.exploration_rate:
+            action, _ = self.policy.predict(self._last_obs, deterministic=False)  # type: ignore[arg-type]
+        else:
+            action = np.array([self._explore(i) for i in range(n_envs)])
+        return action, action
+
+    def _explore(self, env_index: int) -> int:
+        if np.random.rand() < self.succeed_prob:
+            assert self.env is not None
+            mask = self.env.env_method("successful_action_mask", indices=[env_index])[0]
+            candidates = np.flatnonzero(mask)
+            if len(candidates):
+                return int(np.random.choice(candidates))
+        return int(self.action_space.sample())
 
 
 class _StepFlags(gym.Wrapper):
@@ -366,7 +414,11 @@ def collect_with_dqn(
         raise ValueError(f"collect_with_dqn: last_n must be an integer >= 1, got {last_n!r}")
     env_kwargs = dict(env_kwargs or {})
     vec_env = make_vec_env(env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs, wrapper_class=_StepFlags)
-    model = make_dqn(vec_env, config, seed=seed, device=device)
+    if config.explore_succeed_prob > 0:
+        model = make_dqn(vec_env, config, seed=seed, device=device, dqn_class=GuidedExplorationDQN)
+        model.succeed_prob = config.explore_succeed_prob  # type: ignore[attr-defined]
+    else:
+        model = make_dqn(vec_env, config, seed=seed, device=device)
     steps = -(-config.total_steps // config.n_envs) * config.n_envs
     recorder = _Recorder(capacity=min(int(last_n), steps), every=max(1, steps // config.n_envs // _SERIES_POINTS))
     callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])

@@ -50,7 +50,12 @@ def conv_layers_with_output_stride(output_stride: int) -> ConvLayers:
     return ((f1, k1, first), (f2, k2, second), *rest)
 
 
-def _validate_conv_layers(conv_layers: Sequence[Sequence[int]]) -> ConvLayers:
+def validate_conv_layers(conv_layers: Sequence[Sequence[int]]) -> ConvLayers:
+    """``conv_layers`` as a tuple of ``(filters, kernel, stride)`` int triples.
+
+    :raises ValueError: a layer that is not three values >= 1, or a last layer without the two
+        filters of the two Q-maps.
+    """
     layers = tuple(tuple(int(v) for v in layer) for layer in conv_layers)
     if len(layers) < 1 or any(len(layer) != 3 or min(layer) < 1 for layer in layers):
         raise ValueError(
@@ -58,7 +63,7 @@ def _validate_conv_layers(conv_layers: Sequence[Sequence[int]]) -> ConvLayers:
             f"value >= 1, got {conv_layers!r}"
         )
     if layers[-1][0] != 2:
-        raise ValueError(f"the last conv layer must have 2 filters (one Q-map per hand state), got {layers[-1]!r}")
+        raise ValueError(f"conv_layers: the last layer must have 2 filters (one Q-map per hand state), got {layers[-1]!r}")
     return layers
 
 
@@ -108,7 +113,7 @@ class FCNQNetwork(nn.Module):
             raise ValueError(f"in_channels must be >= 1, got {in_channels!r}")
         self.image_size = int(image_size)
         self.in_channels = int(in_channels)
-        self.conv_layers = _validate_conv_layers(conv_layers)
+        self.conv_layers = validate_conv_layers(conv_layers)
         layers: list[nn.Module] = []
         channels = self.in_channels
         for index, (filters, kernel, stride) in enumerate(self.conv_layers):
@@ -254,7 +259,7 @@ class FCNDQNPolicy(DQNPolicy):
     ) -> None:
         _check_spaces(observation_space, action_space)
         # Set before DQNPolicy.__init__, which builds the networks through make_q_net().
-        self.conv_layers = _validate_conv_layers(conv_layers)
+        self.conv_layers = validate_conv_layers(conv_layers)
         super().__init__(
             observation_space,
             action_space,

@@ -8,7 +8,7 @@ the key); ranges are checked by :func:`validate`, which runs before any compute 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
@@ -57,6 +57,10 @@ class DQNSettings:
     n_envs: int = 1
     # Stride of the second conv: 2 is the paper's net (1/8 maps); 1 keeps 1/4 maps for small images.
     second_stride: int = 2
+    # [[filters, kernel, stride], ...] replacing the paper's layers (and second_stride); null keeps them.
+    conv_layers: Optional[List[List[int]]] = None
+    # Collection only: probability that an exploratory action is a random state-changing one.
+    explore_succeed_prob: float = 0.0
 
 
 @dataclass
@@ -85,6 +89,8 @@ class ClassifierConfig:
     name: str = "decision_tree"
     # States per predict_all_actions call in State Projection (large for trees: call overhead).
     projection_batch_size: int = 4096
+    # DRN: reuse a fit of the same dataset, labels, seed and settings (a threshold grid shares most).
+    cache_fits: bool = True
     drn: DRNSettings = field(default_factory=DRNSettings)
 
 
@@ -114,6 +120,8 @@ class TransferConfig:
     # The target task's env config, composed from conf/env by the pair's defaults list.
     target_env: Optional[EnvConfig] = None
     steps: int = 10_000
+    # End a run once the 80% metric is reached (Table 1 needs only the metric).
+    stop_at_target: bool = False
 
 
 @dataclass
@@ -193,7 +201,15 @@ def validate(cfg: RunConfig) -> None:
     _one_of("collect.dqn.optimizer", d.optimizer, ("adam", "momentum"))
     _at_least("collect.dqn.n_envs", d.n_envs, 1)
     _one_of("collect.dqn.second_stride", str(d.second_stride), ("1", "2"))
+    if d.conv_layers is not None:
+        from opi_runner.dqn.policy import validate_conv_layers
+
+        try:
+            validate_conv_layers(d.conv_layers)
+        except ValueError as error:
+            raise ConfigError(f"collect.dqn.{error}") from None
     _within("collect.dqn.gamma", d.gamma, 0.0, 1.0)
+    _within("collect.dqn.explore_succeed_prob", d.explore_succeed_prob, 0.0, 1.0)
     _one_of("classifier.name", cfg.classifier.name, CLASSIFIERS)
     _at_least("classifier.drn.steps", cfg.classifier.drn.steps, 1)
     _at_least("classifier.projection_batch_size", cfg.classifier.projection_batch_size, 1)

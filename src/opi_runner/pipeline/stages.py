@@ -20,7 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.cache import CachedFitClassifier, StageCache, stage_key
 from opi_runner.pipeline.schema import ConfigError, EnvConfig, RunConfig
 from opi_runner.spaces_util import obs_stack
 
@@ -179,6 +179,8 @@ def dqn_config(cfg: RunConfig, total_steps: int):
         exploration_steps=d.exploration_steps,
         n_envs=d.n_envs,
         second_stride=d.second_stride,
+        conv_layers=None if d.conv_layers is None else tuple(tuple(layer) for layer in d.conv_layers),
+        explore_succeed_prob=d.explore_succeed_prob,
     )
 
 
@@ -319,9 +321,17 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
             ta=t.ta, tc=t.tc, max_blocks=t.max_blocks, max_iterations=t.max_iterations,
             ta_counts=t.ta_counts, projection_batch_size=cfg.classifier.projection_batch_size,
         )
-        result = online_partition_iteration(
-            store, make_classifier_factory(cfg, env), opi_cfg, seed=cfg.seed, progress=show_progress()
-        )
+        make_classifier = make_classifier_factory(cfg, env)
+        if cfg.classifier.name == "drn" and cfg.classifier.cache_fits:
+            settings = {"classifier": _config_dict(cfg.classifier), "device": cfg.device}
+            make_plain = make_classifier
+
+            def make_classifier() -> CachedFitClassifier:
+                return CachedFitClassifier(make_plain(), cache, settings, collected.key)
+
+        result = online_partition_iteration(store, make_classifier, opi_cfg, seed=cfg.seed, progress=show_progress())
+        if isinstance(result.classifier, CachedFitClassifier):
+            result.classifier = result.classifier.inner
         env.close()
         with open(out / "partition.pkl", "wb") as fh:
             pickle.dump(result, fh)
@@ -439,7 +449,7 @@ def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, pa
             steps=cfg.transfer.steps, seed=cfg.seed,
             source_quotient=QuotientMDP.from_partition(result), source_classifier=result.classifier,
             source_tc=cfg.thresholds.tc, source_dqn_path=source_dqn if source_dqn.exists() else None,
-            device=cfg.device, progress=show_progress(),
+            device=cfg.device, progress=show_progress(), stop_at_target=cfg.transfer.stop_at_target,
         )
         metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
         (out / "metrics.json").write_text(json.dumps(metrics))

@@ -7,8 +7,8 @@
 each into the MLflow experiment ``table1-<scale>``; finished jobs are skipped on a rerun and the
 source stages are cached per seed, shared by the three methods. ``report`` reads that
 experiment and writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials
-that reached the target, "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1
-against both baselines, and the paper's numbers beside ours.
+that reached the target ("(k/n)" when only k of n did), "-" where none did, bold where Welch's
+t-test (scipy) gives P < 0.1 against both baselines, and the paper's numbers beside ours.
 """
 
 from __future__ import annotations
@@ -74,19 +74,26 @@ class Cell:
         return values[np.isfinite(values)]
 
     def text(self) -> str:
-        r = self.reached
-        if not len(r):
-            return "-"
-        return f"{r.mean():.0f} +- {r.std(ddof=1) if len(r) > 1 else 0.0:.0f}"
+        """The cell: mean +- std of the trials that reached the target, "-" when none did;
+        "(k/n)" is added when only k of the n trials did, "not run" when there are no trials."""
+        r, n = self.reached, len(self.steps)
+        if not n:
+            return "not run"
+        text = f"{r.mean():.0f} +- {r.std(ddof=1) if len(r) > 1 else 0.0:.0f}" if len(r) else "-"
+        return text if len(r) == n else f"{text} ({len(r)}/{n})"
 
 
 def beats(options: Cell, baseline: Cell) -> bool:
     """Options significantly faster than a baseline: Welch's t-test P < 0.1 with a lower mean,
-    or the baseline never reached the target while options did (the paper bolds those)."""
+    or the baseline never reached the target while options did (the paper bolds those).
+
+    Conservative where budgets censor trials: options must have reached the target in every
+    trial, and a baseline's trials that never did are left out (which can only make it look
+    faster)."""
     from scipy.stats import ttest_ind
 
     a, b = options.reached, baseline.reached
-    if not len(a):
+    if not len(a) or len(a) < len(options.steps):
         return False
     if not len(b):
         return True
@@ -150,7 +157,8 @@ def write_tables(cells: dict[str, dict[str, Cell]], out: Path, scale: str) -> li
         writer.writerows(rows)
     (out / "table1.md").write_text(
         f"Table 1 (scale={scale}): time steps until the goal was reached in >= 80% of a 50-episode window; "
-        "mean +- std over the trials that reached it; '-' never; bold: Welch's t-test P < 0.1 against both baselines.\n\n"
+        "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
+        "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
         "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(md) + "\n"
     )
     (out / "table1.tex").write_text(

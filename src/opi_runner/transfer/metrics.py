@@ -31,6 +31,13 @@ def steps_to_success_rate(
     if len(hits) < window:
         return None
     in_window = np.convolve(hits, np.ones(window), mode="valid")  # successes of windows ending at i
-    # Compare counts, not fractions: 40 of 50 is exactly 0.8 without rounding doubt.
-    reached = np.flatnonzero(in_window >= np.ceil(rate * window - 1e-9))
+    reached = np.flatnonzero(in_window >= required_successes(window, rate))
     return int(ends[reached[0] + window - 1]) if len(reached) else None
+
+
+def required_successes(window: int, rate: float) -> int:
+    """Successes a ``window``-episode window needs to reach ``rate``.
+
+    Counts, not fractions, are compared: 40 of 50 is exactly 0.8 without rounding doubt.
+    """
+    return int(np.ceil(rate * window - 1e-9))

@@ -40,7 +40,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
 from opi_runner.quotient import QuotientMDP
-from opi_runner.transfer.metrics import steps_to_success_rate
+from opi_runner.transfer.metrics import required_successes, steps_to_success_rate
 from opi_runner.transfer.options import DEFAULT_MAX_LENGTH, Option, OptionSet, OptionValues
 
 METHODS = ("options", "baseline", "share_weights")
@@ -62,6 +62,9 @@ class TransferConfig:
     :param option_max_length: step cap of an option; None: the env's ``max_steps`` (20).
     :param window: episodes per window of the success-rate metric (50).
     :param rate: success rate the metric waits for (0.8).
+    :param stop_at_target: end training as soon as the metric is reached: Table 1 needs only
+        the metric, and the rest of the budget cannot change it (the learning curve then ends
+        there too).
     """
 
     method: str = "options"
@@ -72,6 +75,7 @@ class TransferConfig:
     option_max_length: int | None = None
     window: int = 50
     rate: float = 0.8
+    stop_at_target: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -264,10 +268,15 @@ def load_source_weights(model: DQN, path: str | Path) -> None:
 
 
 class _EpisodeRecorder(TrainingSeriesRecorder):
-    """Records every finished episode (Monitor's ``info["episode"]``) and thinned loss/epsilon."""
+    """Records every finished episode (Monitor's ``info["episode"]``) and thinned loss/epsilon.
 
-    def __init__(self, every: int) -> None:
+    With ``stop_window=(window, rate)`` it ends training once the last ``window`` episodes
+    reached ``rate`` (the Table 1 metric is then known).
+    """
+
+    def __init__(self, every: int, stop_window: tuple[int, float] | None = None) -> None:
         super().__init__(every)
+        self.stop_window = stop_window
         self.end_steps: list[int] = []
         self.returns: list[float] = []
         self.lengths: list[int] = []
@@ -287,6 +296,10 @@ class _EpisodeRecorder(TrainingSeriesRecorder):
             self.returns.append(float(episode.get("r", np.nan)))
             self.lengths.append(int(episode.get("l", -1)))
             self.successes.append(bool(info["is_success"]) if "is_success" in info else terminated and rewards[i] > 0)
+        if self.stop_window is not None and np.any(dones):
+            window, rate = self.stop_window
+            if len(self.successes) >= window and sum(self.successes[-window:]) >= required_successes(window, rate):
+                return False
         return True
 
 
@@ -387,6 +400,7 @@ def train_on_target(
     option_max_length: int | None = None,
     window: int = 50,
     rate: float = 0.8,
+    stop_at_target: bool = False,
     callback: BaseCallback | None = None,
 ) -> TransferResult:
     """Train the DQN on a target task with one transfer method and measure steps to 80% success.
@@ -411,14 +425,16 @@ def train_on_target(
     :param device: torch device of the DQN.
     :param progress: show SB3's progress bar.
     :param option_alpha: see :class:`TransferConfig` (also ``option_epsilon``,
-        ``option_gamma``, ``option_max_length``, ``window``, ``rate``). Sources a method does
+        ``option_gamma``, ``option_max_length``, ``window``, ``rate``, ``stop_at_target``). Sources a method does
         not use are ignored.
     :param callback: an extra SB3 callback, called after the episode recorder at every step.
     :raises ValueError: a bad setting (see :class:`TransferConfig`), a missing source for the
         method, options with ``n_envs > 1``, a source classifier whose action count differs
         from the target env's, or source DQN weights that do not fit.
     """
-    config = TransferConfig(method, steps, option_alpha, option_epsilon, option_gamma, option_max_length, window, rate)
+    config = TransferConfig(
+        method, steps, option_alpha, option_epsilon, option_gamma, option_max_length, window, rate, stop_at_target
+    )
     if method == "options":
         if source_quotient is None or source_classifier is None:
             raise ValueError("train_on_target: method 'options' needs source_quotient and source_classifier")
@@ -461,7 +477,10 @@ def train_on_target(
         model = OptionsDQN.from_dqn(model, option_set, values)
         option_targets = option_set.targets
 
-    recorder = _EpisodeRecorder(every=max(1, int(steps) // dqn_config.n_envs // _SERIES_POINTS))
+    recorder = _EpisodeRecorder(
+        every=max(1, int(steps) // dqn_config.n_envs // _SERIES_POINTS),
+        stop_window=(window, rate) if stop_at_target else None,
+    )
     callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
     start = time.perf_counter()
     model.learn(
