@@ -7,6 +7,6 @@ kwargs:
   num_cells: ${scale.pucks_cells}
   cell_size: 28
   height_noise: 0.0
-collect_steps: {smoke: 200, small: 10000, paper: 800000}
+collect_steps: {smoke: 500, small: 10000, paper: 800000}
 # The paper's block cap for the pucks world.
 max_blocks: 10

@@ -16,7 +16,8 @@ collect:
     second_stride: 1
     learning_starts: 60
     train_freq: 4
-    # In 200 uniform steps 3 pucks are almost never stacked, and OPI needs a rewarded transition.
+    # Uniform pixels almost never stack 3 pucks in a smoke budget (500 steps), and OPI needs a
+    # rewarded transition.
     explore_succeed_prob: 1.0
     # The slim network of scale=small.
     conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]

@@ -62,6 +62,7 @@ def test_cell_text_counts_the_trials_that_reached_the_target() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)  # the suite's longest test: 4 sources and 30 transfer jobs (~4 min alone)
 def test_table1_run_and_report_every_pair_at_smoke(tmp_path) -> None:
     """`table1 run` of all 10 pairs x 3 methods through the multirun machinery, then `report`
     from the MLflow store alone. Shapes, not values: smoke budgets learn nothing."""
