@@ -1,6 +1,6 @@
 """DQN collection throughput: env steps/s with training, next to the bare SB3 train-step rate (SPEC 8).
 
-Usage: ``python bench/bench_dqn.py [--steps N] [--train-steps N]``
+Usage: ``python bench/bench_dqn.py [--steps N] [--train-steps N] [--only NAME]``
 
 For each scale, ``collect_with_dqn`` runs ``learning_starts + steps`` env steps of 2-puck
 stacking (so ``steps`` of them with one gradient step each, the paper's setting), then, on the
@@ -55,6 +55,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100, help="env steps with training per scale")
     parser.add_argument("--train-steps", type=int, default=20, help="bare gradient steps timed per scale")
+    parser.add_argument("--only", default="", help="run only the scales whose name contains this text")
     args = parser.parse_args()
 
     th.set_num_threads(1)
@@ -62,7 +63,7 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     header = f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8}"
     print(f"{header} {'act ms':>8} {'(cpu)':>8}")
-    for name, env_kwargs, network in SCALES:
+    for name, env_kwargs, network in (scale for scale in SCALES if args.only in scale[0]):
         config = DQNConfig(total_steps=60 + args.steps, optimizer="adam", **network)
         result = {}
 
