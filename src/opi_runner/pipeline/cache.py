@@ -13,11 +13,14 @@ import hashlib
 import json
 import logging
 import os
+import pickle
 import shutil
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from opi_runner import __version__
 
@@ -86,10 +89,6 @@ class CachedFitClassifier:
         self.dataset_key = dataset_key
 
     def fit(self, states: Any, actions: Any, labels: Any, num_blocks: int, *, seed: int) -> dict[str, float]:
-        import pickle
-
-        import numpy as np
-
         digest = hashlib.sha256()
         for array in (actions, labels):
             array = np.ascontiguousarray(array)
