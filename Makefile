@@ -10,7 +10,7 @@ SCALE ?= small
 OVERRIDES ?=
 PYTEST_ARGS ?=
 
-.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5
+.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -22,6 +22,7 @@ help:
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
 	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
 	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
+	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks_world_budget.*"
 
 install: $(STAMP)
 
@@ -65,6 +66,10 @@ report-fig5: install
 
 reproduce-fig3: install
 	$(PY) -m opi_runner.pipeline.fig3 --scale $(SCALE) --out results
+
+# Blocks world: how many uniform random steps OPI needs to find the exact minimal partition.
+blocks-world-budget: install
+	$(PY) scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2 3 4
 
 clean:
 	rm -rf outputs multirun .cache .pytest_cache

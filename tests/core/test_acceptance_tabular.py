@@ -13,6 +13,8 @@ self-loops then carry every split to the neighbours, and with 3000 random steps 
 the 800-944 pairs unseen) OPI ends with one block per state whatever T_a is (ARI ~0.37).
 The budgets below visit (nearly) every pair: blocks world uses the paper's 15 000 steps per
 task, the grid pucks world 20 000 random steps (at 3000 it hits the 10-block cap).
+``make blocks-world-budget`` (scripts/blocks_world_budget.py) measures blocks world at 3000 to
+15 000 steps: 0 of 60 task-seeds exact at 3000, 60 of 60 from 10 000.
 """
 
 from __future__ import annotations

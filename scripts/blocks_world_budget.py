@@ -1,0 +1,170 @@
+"""How much random experience OPI needs in blocks world: learned vs exact minimal partition.
+
+For every one of the 12 blocks-world tasks (3 blocks, 4 positions), every budget of uniform
+random steps and every seed: collect -> Online Partition Iteration with a decision tree
+(scikit-learn defaults, T_a = 0, block cap 100, the paper's blocks-world settings) -> score
+the learned partition on the visited state-action pairs against the exact coarsest
+reward-respecting partition, and plan in its quotient MDP from every start state of the exact
+model.
+
+Columns of the per-budget summary (``<out>.md``):
+
+* ``unseen pairs``: non-terminal state-action pairs of the exact model never tried.
+* ``exact``: tasks whose learned partition has ARI >= 0.99 against the exact one and the same
+  number of blocks (the acceptance check of ``tests/core/test_acceptance_tabular.py``).
+* ``ARI``, ``blocks / minimal``: mean over tasks and seeds.
+* ``purity``: 1 means every learned block lies inside one exact block (the learned partition
+  refines the minimal one: a valid, if larger, homomorphism).
+* ``optimal``: tasks whose quotient plans the optimal return from every start state;
+  ``return``: achieved / optimal return summed over start states.
+
+``<out>.csv`` has one row per task, budget and seed; ``<out>.png`` plots the summary.
+
+Usage::
+
+    .venv/bin/python scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+from opi_runner.classifiers import DecisionTreeBlockClassifier, NearestNeighbourBlockClassifier
+from opi_runner.envs.blocks_world import BlocksWorldEnv
+from opi_runner.experience import collect_random
+from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_indices, store_pair_labels
+from opi_runner.opi import OPIConfig, online_partition_iteration
+from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+
+CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockClassifier}
+TASKS = [(position, height) for position in range(4) for height in range(3)]
+
+
+def run_one(goal_position: int, goal_height: int, steps: int, seed: int, classifier: str) -> dict[str, float]:
+    """Collect, partition, score and plan for one task, budget and seed."""
+    env = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height)
+    store = collect_random(env, steps, seed=seed)
+    model = env.exact_model()
+    states, actions = store_pair_indices(store, model)
+    live_pairs = int((~model.terminal).sum()) * model.num_actions
+    visited = len(np.unique(states * model.num_actions + actions))
+
+    config = OPIConfig(ta=0, max_blocks=100, projection_batch_size=4096)
+    make = CLASSIFIERS[classifier]
+    result = online_partition_iteration(store, lambda: make(model.num_actions), config, seed=seed)
+    scores = score_partition(result.block_labels, store_pair_labels(store, model, minimal_partition(model)))
+
+    starts = model.start_states
+    optimal = model.optimal_values()[starts]
+    policy = QuotientPolicy(QuotientMDP.from_partition(result), result.classifier, rng=seed)
+    achieved = evaluate(
+        env, policy, episodes=len(starts), seed=seed, start_states=list(model.observations[starts]), start_key="observation"
+    ).episode_rewards
+    return {
+        "goal_position": goal_position,
+        "goal_height": goal_height,
+        "steps": steps,
+        "seed": seed,
+        "unseen_pairs": live_pairs - visited,
+        "live_pairs": live_pairs,
+        "num_blocks": result.num_blocks,
+        "minimal_blocks": scores["reference_blocks"],
+        "stop_reason": result.stop_reason,
+        "ari": scores["ari"],
+        "purity": scores["purity"],
+        "exact": bool(scores["ari"] >= 0.99 and result.num_blocks == scores["reference_blocks"]),
+        "optimal_from_every_start": bool(np.allclose(achieved, optimal)),
+        "return_ratio": float(achieved.sum() / optimal.sum()),
+    }
+
+
+def summarise(rows: list[dict[str, float]]) -> str:
+    """One markdown row per budget (means over tasks and seeds)."""
+    lines = [
+        "| random steps | unseen pairs | exact (ARI >= 0.99, same blocks) | ARI | blocks / minimal | purity "
+        "| optimal from every start | return / optimal |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for steps in sorted({row["steps"] for row in rows}):
+        group = [row for row in rows if row["steps"] == steps]
+        n = len(group)
+
+        def mean(key: str, group: list[dict[str, float]] = group) -> float:
+            return float(np.mean([row[key] for row in group]))
+
+        lines.append(
+            f"| {steps} | {mean('unseen_pairs'):.0f} of {mean('live_pairs'):.0f} "
+            f"| {sum(row['exact'] for row in group)}/{n} | {mean('ari'):.3f} "
+            f"| {mean('num_blocks'):.1f} / {mean('minimal_blocks'):.1f} | {mean('purity'):.3f} "
+            f"| {sum(row['optimal_from_every_start'] for row in group)}/{n} | {mean('return_ratio'):.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, float]], path: Path) -> None:
+    """Left: ARI and the share of exact / optimally planning tasks; right: blocks and unseen pairs."""
+    budgets = sorted({row["steps"] for row in rows})
+
+    def column(key: str, reduce=np.mean) -> np.ndarray:
+        return np.array([reduce([float(row[key]) for row in rows if row["steps"] == s]) for s in budgets])
+
+    figure = Figure(figsize=(10, 3.8), dpi=120)
+    FigureCanvasAgg(figure)
+    left, right = figure.subplots(1, 2)
+    ari, ari_std = column("ari"), column("ari", np.std)
+    left.plot(budgets, ari, "o-", label="ARI vs exact minimal (mean)")
+    left.fill_between(budgets, np.clip(ari - ari_std, 0, 1), np.clip(ari + ari_std, 0, 1), alpha=0.2)
+    left.plot(budgets, column("exact"), "s--", label="share of runs: exact partition")
+    left.plot(budgets, column("optimal_from_every_start"), "^:", label="share of runs: optimal from every start")
+    left.set(xlabel="uniform random steps", ylim=(0, 1.05), title="Learned vs exact partition")
+    left.legend(fontsize=8, loc="lower right")
+    right.plot(budgets, column("num_blocks"), "o-", label="learned blocks")
+    right.plot(budgets, column("minimal_blocks"), "k--", label="minimal blocks")
+    right.plot(budgets, column("unseen_pairs"), "s:", label="unseen state-action pairs")
+    right.set(xlabel="uniform random steps", title="Blocks and coverage (mean over runs)")
+    right.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, bbox_inches="tight")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, nargs="+", default=[3000, 5000, 7500, 10000, 15000])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--classifier", choices=sorted(CLASSIFIERS), default="tree")
+    parser.add_argument("--out", type=Path, default=Path("results/blocks_world_budget"))
+    args = parser.parse_args(argv)
+    if min(args.steps) < 1:
+        parser.error(f"--steps must be >= 1, got {min(args.steps)}")
+
+    jobs = [(p, h, s, seed) for s in args.steps for seed in args.seeds for p, h in TASKS]
+    rows = [
+        run_one(p, h, s, seed, args.classifier)
+        for p, h, s, seed in tqdm(jobs, desc="tasks", disable=not sys.stderr.isatty())
+    ]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with args.out.with_suffix(".csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    table = summarise(rows)
+    args.out.with_suffix(".md").write_text(
+        f"Blocks world, 12 tasks x seeds {args.seeds}, classifier {args.classifier}, T_a 0, cap 100 "
+        f"(`scripts/blocks_world_budget.py`):\n\n{table}"
+    )
+    plot(rows, args.out.with_suffix(".png"))
+    print(table, end="")
+    print(f"wrote {args.out.with_suffix('.md')}, .csv and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
