@@ -2,10 +2,10 @@
 
 For every one of the 12 blocks-world tasks (3 blocks, 4 positions), every budget of uniform
 random steps and every seed: collect -> Online Partition Iteration with a decision tree
-(scikit-learn defaults, T_a = 0, block cap 100, the paper's blocks-world settings) -> score
-the learned partition on the visited state-action pairs against the exact coarsest
-reward-respecting partition, and plan in its quotient MDP from every start state of the exact
-model.
+(scikit-learn defaults, T_a = 0 unless ``--ta``, block cap 100: the paper's blocks-world
+settings) -> score the learned partition on the visited state-action pairs against the exact
+coarsest reward-respecting partition, and plan in its quotient MDP from every start state of
+the exact model.
 
 Columns of the per-budget summary (``<out>.md``):
 
@@ -48,7 +48,9 @@ CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockC
 TASKS = [(position, height) for position in range(4) for height in range(3)]
 
 
-def run_one(goal_position: int, goal_height: int, steps: int, seed: int, classifier: str) -> dict[str, float]:
+def run_one(
+    goal_position: int, goal_height: int, steps: int, seed: int, classifier: str, ta: int = 0
+) -> dict[str, float]:
     """Collect, partition, score and plan for one task, budget and seed."""
     env = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height)
     store = collect_random(env, steps, seed=seed)
@@ -57,7 +59,7 @@ def run_one(goal_position: int, goal_height: int, steps: int, seed: int, classif
     live_pairs = int((~model.terminal).sum()) * model.num_actions
     visited = len(np.unique(states * model.num_actions + actions))
 
-    config = OPIConfig(ta=0, max_blocks=100, projection_batch_size=4096)
+    config = OPIConfig(ta=ta, max_blocks=100, projection_batch_size=4096)
     make = CLASSIFIERS[classifier]
     result = online_partition_iteration(store, lambda: make(model.num_actions), config, seed=seed)
     scores = score_partition(result.block_labels, store_pair_labels(store, model, minimal_partition(model)))
@@ -66,7 +68,12 @@ def run_one(goal_position: int, goal_height: int, steps: int, seed: int, classif
     optimal = model.optimal_values()[starts]
     policy = QuotientPolicy(QuotientMDP.from_partition(result), result.classifier, rng=seed)
     achieved = evaluate(
-        env, policy, episodes=len(starts), seed=seed, start_states=list(model.observations[starts]), start_key="observation"
+        env,
+        policy,
+        episodes=len(starts),
+        seed=seed,
+        start_states=list(model.observations[starts]),
+        start_key="observation",
     ).episode_rewards
     return {
         "goal_position": goal_position,
@@ -140,14 +147,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, nargs="+", default=[3000, 5000, 7500, 10000, 15000])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--classifier", choices=sorted(CLASSIFIERS), default="tree")
+    parser.add_argument("--ta", type=int, default=0, help="block size threshold T_a (the paper: 0 for blocks world)")
     parser.add_argument("--out", type=Path, default=Path("results/blocks_world_budget"))
     args = parser.parse_args(argv)
     if min(args.steps) < 1:
         parser.error(f"--steps must be >= 1, got {min(args.steps)}")
+    if args.ta < 0:
+        parser.error(f"--ta must be >= 0, got {args.ta}")
 
     jobs = [(p, h, s, seed) for s in args.steps for seed in args.seeds for p, h in TASKS]
     rows = [
-        run_one(p, h, s, seed, args.classifier)
+        run_one(p, h, s, seed, args.classifier, args.ta)
         for p, h, s, seed in tqdm(jobs, desc="tasks", disable=not sys.stderr.isatty())
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -157,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         writer.writerows(rows)
     table = summarise(rows)
     args.out.with_suffix(".md").write_text(
-        f"Blocks world, 12 tasks x seeds {args.seeds}, classifier {args.classifier}, T_a 0, cap 100 "
+        f"Blocks world, 12 tasks x seeds {args.seeds}, classifier {args.classifier}, T_a {args.ta}, cap 100 "
         f"(`scripts/blocks_world_budget.py`):\n\n{table}"
     )
     plot(rows, args.out.with_suffix(".png"))
