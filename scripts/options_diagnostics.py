@@ -17,7 +17,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
 import opi_runner  # noqa: F401  (registers the opi/ envs)
+from opi_runner.pipeline.stages import StageResult, load_partition
 from opi_runner.quotient import QuotientMDP
 from opi_runner.transfer.options import Option, OptionSet
 
@@ -75,9 +75,14 @@ def main(argv: list[str] | None = None) -> int:
         params = run.data.params
         config = OmegaConf.load(client.download_artifacts(run.info.run_id, "config/config.yaml"))
         target = OmegaConf.to_container(config.transfer.target_env, resolve=True)
-        partition_dir = Path(params["cache_dir"]) / run.data.tags["opi.cache.partition"]
-        with open(partition_dir / "partition.pkl", "rb") as handle:
-            result = pickle.load(handle)
+        key = run.data.tags["opi.cache.partition"]
+        partition_dir = Path(params["cache_dir"]) / key
+        if not (partition_dir / "partition.pkl").exists():
+            print(
+                f"| {params.get('transfer.name', '?')} | {params.get('seed')} | source not in the stage cache ({partition_dir}) |"
+            )
+            continue
+        result = load_partition(StageResult(key, partition_dir, cached=True))
         options = OptionSet.from_quotient(
             QuotientMDP.from_partition(result), result.classifier, tc=float(params["thresholds.tc"]), rng=args.seed
         )
