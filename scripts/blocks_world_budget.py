@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import sys
 from pathlib import Path
 
@@ -39,13 +40,32 @@ from tqdm.auto import tqdm
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier, NearestNeighbourBlockClassifier
 from opi_runner.envs.blocks_world import BlocksWorldEnv
+from opi_runner.envs.exact_model import ExactModel
 from opi_runner.experience import collect_random
-from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_indices, store_pair_labels
+from opi_runner.homomorphism import (
+    ExactPartition,
+    minimal_partition,
+    score_partition,
+    store_pair_indices,
+    store_pair_labels,
+)
 from opi_runner.opi import OPIConfig, online_partition_iteration
 from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
 
 CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockClassifier}
 TASKS = [(position, height) for position in range(4) for height in range(3)]
+
+
+@functools.cache
+def exact_task(goal_position: int, goal_height: int) -> tuple[ExactModel, ExactPartition, np.ndarray]:
+    """The exact model of a task, its minimal partition and its optimal values (once per task)."""
+    model = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height).exact_model()
+    return model, minimal_partition(model), model.optimal_values()
+
+
+def by_budget(rows: list[dict[str, float]]) -> dict[int, list[dict[str, float]]]:
+    """The rows of each budget, budgets in increasing order."""
+    return {steps: [row for row in rows if row["steps"] == steps] for steps in sorted({row["steps"] for row in rows})}
 
 
 def run_one(
@@ -54,7 +74,7 @@ def run_one(
     """Collect, partition, score and plan for one task, budget and seed."""
     env = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height)
     store = collect_random(env, steps, seed=seed)
-    model = env.exact_model()
+    model, minimal, optimal_values = exact_task(goal_position, goal_height)
     states, actions = store_pair_indices(store, model)
     live_pairs = int((~model.terminal).sum()) * model.num_actions
     visited = len(np.unique(states * model.num_actions + actions))
@@ -62,10 +82,10 @@ def run_one(
     config = OPIConfig(ta=ta, max_blocks=100, projection_batch_size=4096)
     make = CLASSIFIERS[classifier]
     result = online_partition_iteration(store, lambda: make(model.num_actions), config, seed=seed)
-    scores = score_partition(result.block_labels, store_pair_labels(store, model, minimal_partition(model)))
+    scores = score_partition(result.block_labels, store_pair_labels(store, model, minimal))
 
     starts = model.start_states
-    optimal = model.optimal_values()[starts]
+    optimal = optimal_values[starts]
     policy = QuotientPolicy(QuotientMDP.from_partition(result), result.classifier, rng=seed)
     achieved = evaluate(
         env,
@@ -100,8 +120,7 @@ def summarise(rows: list[dict[str, float]]) -> str:
         "| optimal from every start | return / optimal |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for steps in sorted({row["steps"] for row in rows}):
-        group = [row for row in rows if row["steps"] == steps]
+    for steps, group in by_budget(rows).items():
         n = len(group)
 
         def mean(key: str, group: list[dict[str, float]] = group) -> float:
@@ -118,10 +137,11 @@ def summarise(rows: list[dict[str, float]]) -> str:
 
 def plot(rows: list[dict[str, float]], path: Path) -> None:
     """Left: ARI and the share of exact / optimally planning tasks; right: blocks and unseen pairs."""
-    budgets = sorted({row["steps"] for row in rows})
+    groups = by_budget(rows)
+    budgets = list(groups)
 
     def column(key: str, reduce=np.mean) -> np.ndarray:
-        return np.array([reduce([float(row[key]) for row in rows if row["steps"] == s]) for s in budgets])
+        return np.array([reduce([float(row[key]) for row in group]) for group in groups.values()])
 
     figure = Figure(figsize=(10, 3.8), dpi=120)
     FigureCanvasAgg(figure)
