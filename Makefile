@@ -10,12 +10,13 @@ SCALE ?= small
 OVERRIDES ?=
 PYTEST_ARGS ?=
 
-.PHONY: install run test bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
+.PHONY: install run test lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
 	@echo "make run       the default job: blocks world, decision tree, collect -> partition -> plan"
-	@echo "make test      the whole test suite"
+	@echo "make test      ruff (lint + format check), then the whole test suite"
+	@echo "make lint      ruff check and ruff format --check only"
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
@@ -37,7 +38,12 @@ $(STAMP): pyproject.toml
 run: install
 	$(PY) run.py
 
-test: install
+# Lint first: a lint or formatting error fails `make test`, and so CI.
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: install lint
 	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
 
 bench: install

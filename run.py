@@ -1,10 +1,10 @@
 #!/usr/bin/env python
 """opi-runner: collect -> partition -> plan -> transfer, configured by Hydra (conf/).
 
-    python run.py                                   # blocks world, decision tree, < 1 min
-    python run.py env=grid_pucks
-    python run.py -m thresholds.ta=0,50 thresholds.tc=0.9,0.99 env=pucks_stack2 classifier=drn
-    python run.py --help                            # every group and option
+python run.py                                   # blocks world, decision tree, < 1 min
+python run.py env=grid_pucks
+python run.py -m thresholds.ta=0,50 thresholds.tc=0.9,0.99 env=pucks_stack2 classifier=drn
+python run.py --help                            # every group and option
 """
 
 from __future__ import annotations

@@ -59,8 +59,10 @@ def main() -> None:
     args = parser.parse_args()
 
     th.set_num_threads(1)
-    print(f"torch {th.__version__}, {th.get_num_threads()} thread, {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"torch {th.__version__}, {th.get_num_threads()} thread, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
+    )
     header = f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8}"
     print(f"{header} {'act ms':>8} {'(cpu)':>8}")
     for name, env_kwargs, network in (scale for scale in SCALES if args.only in scale[0]):

@@ -136,8 +136,10 @@ def main() -> None:
         try:
             env = gym.make(env_id)
         except (ImportError, AttributeError, gym.error.Error) as exc:  # module not written yet
-            print(f"| {env_id} | skipped | {_fmt(REFERENCE_STEPS.get(env_id))} | skipped | skipped | "
-                  f"{_fmt(REFERENCE_RESETS.get(env_id))} |")
+            print(
+                f"| {env_id} | skipped | {_fmt(REFERENCE_STEPS.get(env_id))} | skipped | skipped | "
+                f"{_fmt(REFERENCE_RESETS.get(env_id))} |"
+            )
             notes.append(f"{env_id}: skipped ({type(exc).__name__}: {exc})")
             continue
         random_wall, random_cpu, _ = bench_random(env, args.steps, args.seconds)

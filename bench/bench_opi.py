@@ -54,16 +54,23 @@ def main() -> None:
 
     def rows(batch: np.ndarray) -> np.ndarray:
         feats = clf.state_features(batch)
-        return np.concatenate([np.repeat(feats, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (len(batch), 1))], axis=1)
+        return np.concatenate(
+            [np.repeat(feats, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (len(batch), 1))], axis=1
+        )
 
     all_rows = rows(states)
     cases = [
         ("sklearn predict_proba, n*16 rows, one call", lambda: tree.predict_proba(all_rows)),
         ("predict_all_actions, dataset states, one call", lambda: clf.predict_all_actions(states)),
         ("predict_all_actions, 256-state batches", lambda: project_states(clf, states, num_blocks, 0.0, 256)),
-        ("predict_all_actions, one state per call (acting)", lambda: [clf.predict_all_actions(states[i : i + 1]) for i in range(1000)]),
+        (
+            "predict_all_actions, one state per call (acting)",
+            lambda: [clf.predict_all_actions(states[i : i + 1]) for i in range(1000)],
+        ),
     ]
-    print(f"blocks world, {n} states x {a} actions, tree with {tree.get_n_leaves()} leaves, {len(distinct)} distinct states\n")
+    print(
+        f"blocks world, {n} states x {a} actions, tree with {tree.get_n_leaves()} leaves, {len(distinct)} distinct states\n"
+    )
     print("| case | states | seconds | states/s | (s,a) rows/s |")
     print("|---|---|---|---|---|")
     for name, fn in cases:

@@ -212,8 +212,13 @@ def main() -> None:
         print(f"  b{i} (reward {result.block_rewards[i]:g}): {block}")
     for i, tag in ((0, "empty"), (1, "full")):
         plot_pucks_partition(
-            states["image"][i], int(states["hand"][i]), predicted[i], confidence[i], block_names=named,
-            path=args.out / f"partition_hand_{tag}.png", num_blocks=result.num_blocks,
+            states["image"][i],
+            int(states["hand"][i]),
+            predicted[i],
+            confidence[i],
+            block_names=named,
+            path=args.out / f"partition_hand_{tag}.png",
+            num_blocks=result.num_blocks,
             title=f"stack 2, {args.size}x{args.size}: predicted blocks, hand {tag}",
         )
     plot_quotient_graph(quotient, args.out / "quotient.png", block_names=named)

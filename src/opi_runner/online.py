@@ -55,7 +55,9 @@ def run_online_abstraction(
     :raises ValueError: ``ta > 0``, non-positive step counts.
     """
     if config.ta != 0:
-        raise ValueError(f"run_online_abstraction keeps only distinct (state, action) pairs, so ta must be 0, got {config.ta}")
+        raise ValueError(
+            f"run_online_abstraction keeps only distinct (state, action) pairs, so ta must be 0, got {config.ta}"
+        )
     if total_steps < 1 or rebuild_every < 1:
         raise ValueError(f"total_steps and rebuild_every must be >= 1, got {total_steps}, {rebuild_every}")
     rng = np.random.default_rng(seed)
@@ -73,10 +75,19 @@ def run_online_abstraction(
     first = True
     for t in range(total_steps):
         if t and t % rebuild_every == 0:
-            policy = _rebuild(
-                TransitionStore(obs_log, actions, rewards, next_log, terminated, truncated, is_start),
-                make_classifier, config, seed + t, gamma, rng, result, t,
-            ) or policy
+            policy = (
+                _rebuild(
+                    TransitionStore(obs_log, actions, rewards, next_log, terminated, truncated, is_start),
+                    make_classifier,
+                    config,
+                    seed + t,
+                    gamma,
+                    rng,
+                    result,
+                    t,
+                )
+                or policy
+            )
         action = int(random_actions[t]) if policy is None else policy.act(obs)
         next_obs, reward, term, trunc, _ = env.step(action)
         pair = (obs.tobytes(), action)

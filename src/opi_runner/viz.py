@@ -222,13 +222,24 @@ def plot_quotient_graph(
         anchor = figure.dpi_scale_trans + ScaledTranslation(x, y, ax.transData)
         ax.add_patch(
             FancyArrowPatch(
-                (-0.12, radius_in * 0.93), (0.12, radius_in * 0.93), transform=anchor,
-                connectionstyle="arc3,rad=-1.8", arrowstyle="-|>", mutation_scale=12, linewidth=1.3, color="black",
+                (-0.12, radius_in * 0.93),
+                (0.12, radius_in * 0.93),
+                transform=anchor,
+                connectionstyle="arc3,rad=-1.8",
+                arrowstyle="-|>",
+                mutation_scale=12,
+                linewidth=1.3,
+                color="black",
             )
         )
         ax.annotate(
-            "\n".join(edge_text[(s, t)]), (x, y), xytext=(0, radius_in * 72 + 24), textcoords="offset points",
-            ha="center", va="bottom", fontsize=7,
+            "\n".join(edge_text[(s, t)]),
+            (x, y),
+            xytext=(0, radius_in * 72 + 24),
+            textcoords="offset points",
+            ha="center",
+            va="bottom",
+            fontsize=7,
             bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.85},
         )
     span = np.ptp(np.array(list(pos.values())), axis=0).max() if num_states > 1 else 1.0
@@ -237,8 +248,9 @@ def plot_quotient_graph(
     ax.set_xlim(coords[:, 0].min() - margin, coords[:, 0].max() + margin)
     ax.set_ylim(coords[:, 1].min() - margin, coords[:, 1].max() + 0.45 * span)
     ax.set_axis_off()
-    ax.set_title(title or f"quotient MDP: {num_states} abstract states, {num_blocks} blocks, "
-                 f"{int(keys.sum())} abstract actions")
+    ax.set_title(
+        title or f"quotient MDP: {num_states} abstract states, {num_blocks} blocks, {int(keys.sum())} abstract actions"
+    )
     handles = [
         Patch(facecolor="palegreen", edgecolor="black", label="start state"),
         Patch(facecolor="lightsteelblue", edgecolor="black", label="state"),

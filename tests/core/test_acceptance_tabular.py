@@ -72,7 +72,12 @@ def test_blocks_world_matches_exact_partition_and_plans_optimally(goal_position,
     policy = QuotientPolicy(quotient, result.classifier, rng=0)
     starts = model.start_states
     evaluation = evaluate(
-        env, policy, episodes=len(starts), seed=0, start_states=list(model.observations[starts]), start_key="observation"
+        env,
+        policy,
+        episodes=len(starts),
+        seed=0,
+        start_states=list(model.observations[starts]),
+        start_key="observation",
     )
     np.testing.assert_allclose(evaluation.episode_rewards, model.optimal_values()[starts])
     assert evaluation.success_rate == 1.0

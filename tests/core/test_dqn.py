@@ -155,12 +155,15 @@ def _start_layouts(num_cells: int, cell_size: int, count: int):
         yield pucks[:, :2], pucks[:, 2]
 
 
-@pytest.mark.parametrize(("num_cells", "cell_size", "layers", "covers"), [
-    (4, 28, PAPER_CONV_LAYERS, True),  # 112x112, radii 7-11
-    (4, 14, FINE, True),  # 56x56, radii 4-6, second conv stride 1
-    # SPEC 8: the paper's network at 56x56 leaves some pucks without a greedy action.
-    (4, 14, PAPER_CONV_LAYERS, False),
-])
+@pytest.mark.parametrize(
+    ("num_cells", "cell_size", "layers", "covers"),
+    [
+        (4, 28, PAPER_CONV_LAYERS, True),  # 112x112, radii 7-11
+        (4, 14, FINE, True),  # 56x56, radii 4-6, second conv stride 1
+        # SPEC 8: the paper's network at 56x56 leaves some pucks without a greedy action.
+        (4, 14, PAPER_CONV_LAYERS, False),
+    ],
+)
 def test_reachable_actions_cover_every_puck(num_cells, cell_size, layers, covers):
     mask = reachable_action_mask(FCNQNetwork(num_cells * cell_size, layers))
     hit = np.array([pucks_hit(mask, c, r).all() for c, r in _start_layouts(num_cells, cell_size, 300)])
@@ -169,11 +172,14 @@ def test_reachable_actions_cover_every_puck(num_cells, cell_size, layers, covers
         assert 0.05 < 1 - hit.mean() < 0.95
 
 
-@pytest.mark.parametrize(("num_cells", "cell_size", "layers", "num_pucks"), [
-    (4, 28, PAPER_CONV_LAYERS, 2),
-    (4, 28, PAPER_CONV_LAYERS, 3),
-    (4, 14, FINE, 3),
-])
+@pytest.mark.parametrize(
+    ("num_cells", "cell_size", "layers", "num_pucks"),
+    [
+        (4, 28, PAPER_CONV_LAYERS, 2),
+        (4, 28, PAPER_CONV_LAYERS, 3),
+        (4, 14, FINE, 3),
+    ],
+)
 def test_every_action_type_of_visited_states_has_a_greedy_pixel(num_cells, cell_size, layers, num_pucks):
     """Along a walk through stacking states, each ground-truth label present has a reachable pixel."""
     mask = reachable_action_mask(FCNQNetwork(num_cells * cell_size, layers)).reshape(-1)
@@ -257,9 +263,18 @@ def test_optimizer_choice(optimizer, cls):
 
 @pytest.mark.parametrize(
     "bad",
-    [dict(optimizer="rmsprop"), dict(gamma=1.5), dict(buffer_size=0), dict(second_stride=3), dict(explore_succeed_prob=2.0),
-     dict(learning_starts=-1), dict(n_envs=0), dict(exploration_final_eps=2.0),
-     dict(conv_layers=((16, 8, 4), (3, 1, 1))), dict(conv_layers=((16, 8, 0), (2, 1, 1)))],
+    [
+        dict(optimizer="rmsprop"),
+        dict(gamma=1.5),
+        dict(buffer_size=0),
+        dict(second_stride=3),
+        dict(explore_succeed_prob=2.0),
+        dict(learning_starts=-1),
+        dict(n_envs=0),
+        dict(exploration_final_eps=2.0),
+        dict(conv_layers=((16, 8, 4), (3, 1, 1))),
+        dict(conv_layers=((16, 8, 0), (2, 1, 1))),
+    ],
 )
 def test_invalid_config_raises(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
@@ -343,8 +358,9 @@ def test_guided_exploration_takes_state_changing_actions():
     runs = [collect_with_dqn(SMALL_ID, SMALL, guided, seed=3, last_n=120, device="cpu")[0] for _ in range(2)]
     assert np.all(runs[0].next_observations["hand"] != runs[0].observations["hand"])
     assert np.array_equal(runs[0].actions, runs[1].actions)  # seeded
-    uniform = collect_with_dqn(SMALL_ID, SMALL, replace(guided, explore_succeed_prob=0.0), seed=3, last_n=120,
-                               device="cpu")[0]
+    uniform = collect_with_dqn(
+        SMALL_ID, SMALL, replace(guided, explore_succeed_prob=0.0), seed=3, last_n=120, device="cpu"
+    )[0]
     assert np.mean(uniform.next_observations["hand"] != uniform.observations["hand"]) < 0.5
 
 

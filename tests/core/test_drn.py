@@ -13,6 +13,7 @@ from opi_runner.classifiers.drn import (
     DilatedResidualNetwork,
     DRNBlockClassifier,
     fit_temperature,
+    memory_format_for,
     oversample_indices,
     step_learning_rate,
     stratified_split,
@@ -239,3 +240,23 @@ def test_fitted_classifier_survives_pickling(fitted) -> None:
     few = {k: v[:3] for k, v in states.items()}
     np.testing.assert_array_equal(copy.predict_all_actions(few)[0], clf.predict_all_actions(few)[0])
     assert copy.temperature_ == clf.temperature_ and copy.num_actions == clf.num_actions
+
+
+# ----------------------------------------------------------------------------- CPU kernels
+@pytest.mark.parametrize("filters", [8, 16])
+def test_fit_at_56px_in_the_production_memory_format(filters: int) -> None:
+    """A few training steps at 56x56, batch 16, in the format ``fit`` picks.
+
+    torch 2.13's oneDNN backward segfaults on AVX-512 CPUs for an 8-filter DRN in
+    channels_last; the classifier must never take that path, whatever ``filters`` is.
+    """
+    states, actions, labels = square_world(40, seed=1, size=56)
+    clf = small_classifier(filters=filters, steps=5, batch_size=16, eval_every=5)
+    metrics = clf.fit(states, actions, labels, 3, seed=0)
+    assert clf.memory_format is memory_format_for(filters)
+    assert (clf.memory_format is torch.channels_last) == (filters >= 16)
+    assert clf.network_ is not None
+    assert clf.network_.pre[0].weight.is_contiguous(memory_format=clf.memory_format)
+    assert np.isfinite(metrics["val_nll"])
+    blocks, confidence = clf.predict_all_actions({k: v[:2] for k, v in states.items()})
+    assert blocks.shape == (2, 56 * 56) and np.all((confidence > 0) & (confidence <= 1))

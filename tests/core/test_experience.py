@@ -125,7 +125,9 @@ def test_concatenate_dict_observations_and_labels():
     a, b = _dict_store(4), _dict_store(3)
     both = a + b
     assert len(both) == 7
-    np.testing.assert_array_equal(both.observations["hand"], np.concatenate([a.observations["hand"], b.observations["hand"]]))
+    np.testing.assert_array_equal(
+        both.observations["hand"], np.concatenate([a.observations["hand"], b.observations["hand"]])
+    )
     np.testing.assert_array_equal(both.labels, np.concatenate([a.labels, b.labels]))
 
 

@@ -37,7 +37,11 @@ class Runner:
         env = {**os.environ, "OPI_PROJECT_ROOT": str(ROOT), "PYTHONUNBUFFERED": "1"}
         proc = subprocess.run(
             [sys.executable, str(ROOT / "run.py"), *self.args(*overrides)],
-            cwd=self.tmp, env=env, capture_output=True, text=True, timeout=timeout,
+            cwd=self.tmp,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
         )
         if check and proc.returncode != 0:
             raise AssertionError(f"run.py failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")

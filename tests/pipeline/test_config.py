@@ -93,7 +93,9 @@ def test_multirun_templates_compose(name: str, monkeypatch) -> None:
     monkeypatch.setenv("OPI_PROJECT_ROOT", str(CONF.parent))
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         extra = ["env=pucks_stack2", "transfer=stack2_to_stack3"] if name.startswith("table1") else []
-        cfg = compose(config_name="config", overrides=[f"+sweep={name}", "scale=smoke", *extra], return_hydra_config=True)
+        cfg = compose(
+            config_name="config", overrides=[f"+sweep={name}", "scale=smoke", *extra], return_hydra_config=True
+        )
     params = cfg.hydra.sweeper.params
     assert len(params) >= 2
     for key in params:

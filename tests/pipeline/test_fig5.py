@@ -10,9 +10,13 @@ from opi_runner.pipeline import fig5
 
 
 def test_grid_table_and_outputs(tmp_path) -> None:
-    runs = [{"env": e, "ta": ta, "tc": tc, "reward": r + s}
-            for e, r in (("pucks_stack3", 9.0), ("pucks_stairs3", 4.0))
-            for ta in (0, 50) for tc in (0.9, 0.99) for s in (0.0, 1.0)]
+    runs = [
+        {"env": e, "ta": ta, "tc": tc, "reward": r + s}
+        for e, r in (("pucks_stack3", 9.0), ("pucks_stairs3", 4.0))
+        for ta in (0, 50)
+        for tc in (0.9, 0.99)
+        for s in (0.0, 1.0)
+    ]
     table = fig5.grid_table(runs)
     assert len(table) == 8 and table[("pucks_stack3", 0, 0.9)] == (9.5, 0.5, 2)
     fig5.write_outputs(table, tmp_path, "smoke")
@@ -29,8 +33,10 @@ def test_small_scale_runs_the_two_panels_and_paper_scale_the_grid() -> None:
 
 
 def test_panels_at_fixed_thresholds(tmp_path) -> None:
-    runs = [{"env": "pucks_stack2", "ta": ta, "tc": tc, "reward": 10.0 - ta / 100}
-            for ta, tc in ((0, 0.9), (50, 0.9), (100, 0.9), (100, 0.5), (100, 0.99))]
+    runs = [
+        {"env": "pucks_stack2", "ta": ta, "tc": tc, "reward": 10.0 - ta / 100}
+        for ta, tc in ((0, 0.9), (50, 0.9), (100, 0.9), (100, 0.5), (100, 0.99))
+    ]
     fig5.write_outputs(fig5.grid_table(runs), tmp_path, "small", panels_at=(100, 0.9))
     assert len(list(csv.DictReader(open(tmp_path / "fig5.csv")))) == 5
     assert (tmp_path / "fig5.png").exists()
@@ -39,8 +45,11 @@ def test_panels_at_fixed_thresholds(tmp_path) -> None:
 @pytest.mark.slow
 def test_fig5_run_and_report_at_smoke(tmp_path) -> None:
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    overrides = [f"cache_dir={tmp_path / 'cache'}", f"tracking.artifact_root={tmp_path / 'mlruns'}",
-                 f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    overrides = [
+        f"cache_dir={tmp_path / 'cache'}",
+        f"tracking.artifact_root={tmp_path / 'mlruns'}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    ]
     args = ["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "results")]
     assert fig5.main(["run", *args, *overrides]) == 0
     grid = fig5.GRIDS["smoke"]

@@ -16,9 +16,15 @@ def test_tabular_envs_end_to_end(runner, env: str) -> None:
     (run,) = runner.runs()
     assert run.info.status == "FINISHED"
     m, tags, params = run.data.metrics, run.data.tags, run.data.params
-    for key in ("partition/num_blocks", "partition/num_state_blocks", "partition/minimal_blocks",
-                "partition/minimal_state_blocks", "partition/ari", "plan/mean_episode_reward",
-                "plan/optimal_episode_reward"):
+    for key in (
+        "partition/num_blocks",
+        "partition/num_state_blocks",
+        "partition/minimal_blocks",
+        "partition/minimal_state_blocks",
+        "partition/ari",
+        "plan/mean_episode_reward",
+        "plan/optimal_episode_reward",
+    ):
         assert key in m, key
     assert m["plan/mean_episode_reward"] <= m["plan/optimal_episode_reward"] + 1e-9
     assert tags["opi.seed"] == "0" and "git.commit" in tags and tags["opi.cache.collect"].startswith("collect-")
@@ -59,4 +65,3 @@ def test_pucks_dqn_drn_end_to_end(runner) -> None:
     assert m["collect/dataset_size"] == 200
     assert "partition/num_blocks" in m and "plan/mean_episode_reward" in m
     assert "partition/ari" in m  # scored against the ground-truth labels
-

@@ -24,8 +24,9 @@ def parents(runs):
 
 
 def test_threshold_grid_with_joblib(runner) -> None:
-    proc = runner("-m", *BLOCKS, "thresholds.ta=0,5", "thresholds.tc=0.0,0.5",
-                  "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    proc = runner(
+        "-m", *BLOCKS, "thresholds.ta=0,5", "thresholds.tc=0.0,0.5", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"
+    )
     runs = runner.runs()
     (parent,) = parents(runs)
     kids = children(runs)
@@ -87,8 +88,13 @@ def test_submitit_local_launcher(runner) -> None:
 
 def test_sigterm_ends_the_run_killed(runner) -> None:
     args = runner.args("scale=smoke", "collect.steps=2000000", "pictures=false")
-    proc = subprocess.Popen([sys.executable, str(ROOT / "run.py"), *args], cwd=runner.tmp,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "run.py"), *args],
+        cwd=runner.tmp,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         deadline = time.time() + 120
         while time.time() < deadline:

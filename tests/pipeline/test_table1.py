@@ -29,8 +29,13 @@ def test_report_shape_and_marks(tmp_path) -> None:
     for pair in table1.PAIRS:
         for trial in range(5):
             runs.append({"pair": pair, "method": "options", "steps_to_80pct": 1000 + rng.normal(0, 50)})
-            runs.append({"pair": pair, "method": "baseline",
-                         "steps_to_80pct": math.nan if pair == "stack3_to_two_stacks" else 5000 + rng.normal(0, 50)})
+            runs.append(
+                {
+                    "pair": pair,
+                    "method": "baseline",
+                    "steps_to_80pct": math.nan if pair == "stack3_to_two_stacks" else 5000 + rng.normal(0, 50),
+                }
+            )
             runs.append({"pair": pair, "method": "share_weights", "steps_to_80pct": 1000 + rng.normal(0, 50)})
     rows = write_tables(collect_cells(runs), tmp_path, "smoke")
     assert len(rows) == 10 and all(len(r) == 2 + 3 + 3 for r in rows)
@@ -45,9 +50,11 @@ def test_report_shape_and_marks(tmp_path) -> None:
 
 
 def test_report_bolds_a_significant_row(tmp_path) -> None:
-    runs = [{"pair": "stack2_to_stack3", "method": m, "steps_to_80pct": v}
-            for m, base in (("options", 1000), ("baseline", 5000), ("share_weights", 6000))
-            for v in (base, base + 100, base - 100, base + 50)]
+    runs = [
+        {"pair": "stack2_to_stack3", "method": m, "steps_to_80pct": v}
+        for m, base in (("options", 1000), ("baseline", 5000), ("share_weights", 6000))
+        for v in (base, base + 100, base - 100, base + 50)
+    ]
     write_tables(collect_cells(runs), tmp_path, "smoke")
     md = (tmp_path / "table1.md").read_text()
     assert "| 2 stack -> 3 stack | 4 | **1012 +- 85** |" in md  # mean 1012.5, sample std 85.4
@@ -67,8 +74,11 @@ def test_table1_run_and_report_every_pair_at_smoke(tmp_path) -> None:
     """`table1 run` of all 10 pairs x 3 methods through the multirun machinery, then `report`
     from the MLflow store alone. Shapes, not values: smoke budgets learn nothing."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    overrides = [f"cache_dir={tmp_path / 'cache'}", f"tracking.artifact_root={tmp_path / 'mlruns'}",
-                 f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    overrides = [
+        f"cache_dir={tmp_path / 'cache'}",
+        f"tracking.artifact_root={tmp_path / 'mlruns'}",
+        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+    ]
     args = ["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "results")]
     assert table1.main(["run", *args, *overrides]) == 0
     rows = list(csv.DictReader(open(tmp_path / "results" / "table1.csv")))

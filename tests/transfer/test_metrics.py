@@ -42,11 +42,7 @@ def test_reached_later_in_a_long_run() -> None:
     lengths = rng.integers(1, 21, size=len(flags))
     got = steps_to_success_rate(ends(lengths), flags)
     # Brute force over windows.
-    want = next(
-        int(ends(lengths)[i])
-        for i in range(49, len(flags))
-        if sum(flags[i - 49 : i + 1]) >= 40
-    )
+    want = next(int(ends(lengths)[i]) for i in range(49, len(flags)) if sum(flags[i - 49 : i + 1]) >= 40)
     assert got == want
 
 

@@ -11,6 +11,8 @@ import opi_runner  # noqa: F401  (registers the opi/ envs)
 from opi_runner.transfer.options import Option, OptionSet, OptionValues
 
 KW = {"num_cells": 2, "cell_size": 28}  # 56x56
+
+
 @pytest.fixture
 def options() -> tuple[OptionSet, PixelOracle]:
     oracle = PixelOracle(56)

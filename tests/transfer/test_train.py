@@ -128,8 +128,9 @@ def test_stop_at_target_ends_the_run_where_the_metric_is_reached() -> None:
     assert stopped.num_timesteps == stopped.steps_to_80pct < 300
     assert stopped.episode_end_steps[-1] == stopped.steps_to_80pct
     # Never reached: the flag changes nothing.
-    never = oracle_run(env_id=STACK2, steps=120, option_epsilon=0.0, window=10, rate=1.0, stop_at_target=True,
-                       option_max_length=1)
+    never = oracle_run(
+        env_id=STACK2, steps=120, option_epsilon=0.0, window=10, rate=1.0, stop_at_target=True, option_max_length=1
+    )
     assert never.steps_to_80pct is None and never.num_timesteps == 120
 
 
@@ -236,7 +237,14 @@ def test_train_on_target_rejects_missing_or_mismatched_sources() -> None:
         train_on_target("share_weights", STACK3, KW, NO_UPDATES, 10, 0)
     with pytest.raises(ValueError, match="n_envs = 1"):
         train_on_target(
-            "options", STACK3, KW, dataclasses.replace(NO_UPDATES, n_envs=2), 10, 0, stacking_quotient(), PixelOracle(SIZE)
+            "options",
+            STACK3,
+            KW,
+            dataclasses.replace(NO_UPDATES, n_envs=2),
+            10,
+            0,
+            stacking_quotient(),
+            PixelOracle(SIZE),
         )
     with pytest.raises(ValueError, match="scores 3136 actions"):
         train_on_target("options", STACK3, None, NO_UPDATES, 10, 0, stacking_quotient(), PixelOracle(SIZE))  # 112x112

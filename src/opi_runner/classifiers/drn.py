@@ -33,6 +33,7 @@ __all__ = [
     "DilatedResidualNetwork",
     "DRNBlockClassifier",
     "fit_temperature",
+    "memory_format_for",
     "oversample_indices",
     "step_learning_rate",
     "stratified_split",
@@ -128,9 +129,7 @@ class DilatedResidualNetwork(nn.Module):
         return F.interpolate(selected, size=image.shape[-2:], mode="bilinear", align_corners=False)
 
 
-def stratified_split(
-    labels: np.ndarray, val_fraction: float, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
+def stratified_split(labels: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices of a stratified train / held-out split.
 
     Blocks with a single example cannot be stratified: that example stays in training.
@@ -152,9 +151,7 @@ def stratified_split(
     # Each splittable class has >= 2 examples, so len(pool) >= 2 * num_classes and both
     # sides can hold one of each.
     test_size = min(max(int(round(val_fraction * len(pool))), num_classes), len(pool) - num_classes)
-    train_part, val_idx = train_test_split(
-        pool, test_size=test_size, stratify=labels[pool], random_state=seed
-    )
+    train_part, val_idx = train_test_split(pool, test_size=test_size, stratify=labels[pool], random_state=seed)
     train_idx = np.concatenate([index[~splittable], train_part])
     return np.sort(train_idx).astype(np.int64), np.sort(val_idx).astype(np.int64)
 
@@ -293,6 +290,7 @@ class DRNBlockClassifier(StateActionClassifier):
         self.predict_batch_size = predict_batch_size
         self.train_eval_samples = train_eval_samples
         self.device = _resolve_device(device)
+        self.memory_format = memory_format_for(filters)
         self.verbose = verbose
 
         self.network_: DilatedResidualNetwork | None = None
@@ -333,7 +331,9 @@ class DRNBlockClassifier(StateActionClassifier):
         labels = np.asarray(labels, dtype=np.int64).reshape(-1)
         n = len(images)
         if len(actions) != n or len(labels) != n:
-            raise ValueError(f"states, actions and labels must have one row each, got {n}, {len(actions)}, {len(labels)}")
+            raise ValueError(
+                f"states, actions and labels must have one row each, got {n}, {len(actions)}, {len(labels)}"
+            )
         if n == 0:
             raise ValueError("fit needs at least one example")
         if num_blocks < 1:
@@ -355,8 +355,7 @@ class DRNBlockClassifier(StateActionClassifier):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             network = DilatedResidualNetwork(num_blocks, self.filters, images.shape[1])
-        # channels_last lets oneDNN / cuDNN pick faster kernels (~25% per CPU train step).
-        network.to(self.device, memory_format=torch.channels_last)
+        network.to(self.device, memory_format=self.memory_format)
         self.network_ = network
 
         train_idx, val_idx = stratified_split(labels, self.val_fraction, seed)
@@ -490,7 +489,7 @@ class DRNBlockClassifier(StateActionClassifier):
         """``(b, K, S, S)`` logits (uncalibrated, absent blocks masked) of a batch."""
         assert self.network_ is not None and self._logit_offset is not None
         x = torch.from_numpy(images).to(self.device, non_blocking=True)
-        x = x.contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=self.memory_format)
         h = torch.from_numpy(hand).to(self.device, non_blocking=True)
         return self.network_(x, h) + self._logit_offset
 
@@ -513,6 +512,16 @@ class DRNBlockClassifier(StateActionClassifier):
         return out
 
 
+def memory_format_for(filters: int) -> torch.memory_format:
+    """The memory format the DRN trains and predicts in, for a filter cap ``filters``.
+
+    channels_last is 1.3-2x faster per CPU train step (``bench/bench_drn.py --formats``), but
+    torch 2.13's oneDNN backward segfaults on AVX-512 CPUs when a convolution has 2-15 channels
+    in channels_last; with ``filters >= 16`` every layer has >= 16, the measured-safe case.
+    """
+    return torch.channels_last if filters >= 16 else torch.contiguous_format
+
+
 def _balanced_accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     with warnings.catch_warnings():
         # Predicting a block absent from the held-out labels is a legitimate error, not a bug.
@@ -531,7 +540,9 @@ def _resolve_device(device: str) -> torch.device:
     try:
         resolved = torch.device(device)
     except (RuntimeError, TypeError) as error:
-        raise ValueError(f'device must be "auto", "cpu" or a torch device string like "cuda:0", got {device!r}') from error
+        raise ValueError(
+            f'device must be "auto", "cpu" or a torch device string like "cuda:0", got {device!r}'
+        ) from error
     if resolved.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
     return resolved

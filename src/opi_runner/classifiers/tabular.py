@@ -142,9 +142,7 @@ class TabularBlockClassifier(StateActionClassifier):
         distinct, inverse = _unique_rows(self.state_features(states))
         m = len(distinct)
         # Row i * A + j is (state i, action j): all m * A pairs in one call.
-        x = np.concatenate(
-            [np.repeat(distinct, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (m, 1))], axis=1
-        )
+        x = np.concatenate([np.repeat(distinct, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (m, 1))], axis=1)
         proba = self._proba_rows(x)
         blocks = proba.argmax(axis=1)
         confidence = proba[np.arange(len(x)), blocks]

@@ -63,7 +63,9 @@ def validate_conv_layers(conv_layers: Sequence[Sequence[int]]) -> ConvLayers:
             f"value >= 1, got {conv_layers!r}"
         )
     if layers[-1][0] != 2:
-        raise ValueError(f"conv_layers: the last layer must have 2 filters (one Q-map per hand state), got {layers[-1]!r}")
+        raise ValueError(
+            f"conv_layers: the last layer must have 2 filters (one Q-map per hand state), got {layers[-1]!r}"
+        )
     return layers
 
 

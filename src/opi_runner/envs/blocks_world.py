@@ -572,7 +572,9 @@ def blocks_world_exact_model(
     goal = (int(goal_position), int(goal_height))
     num_actions = num_positions**2
     color_sets: list[tuple[int, ...] | None] = (
-        list(itertools.product(range(num_distractor_colors), repeat=num_blocks)) if num_distractor_colors > 0 else [None]
+        list(itertools.product(range(num_distractor_colors), repeat=num_blocks))
+        if num_distractor_colors > 0
+        else [None]
     )
 
     def obs_of(stacks: Stacks, colors: tuple[int, ...] | None) -> np.ndarray:

@@ -250,7 +250,9 @@ class GridPucksEnv(SharedTableViews, gym.Env):
     def _parse_state(self, state: Any) -> tuple[np.ndarray, int]:
         arr = np.asarray(state)
         if arr.shape != (self.num_grid + 1,) or not np.all(arr == np.round(arr)):
-            raise ValueError(f"options['state'] must be {self.num_grid + 1} integers (counts, then hand), got {state!r}")
+            raise ValueError(
+                f"options['state'] must be {self.num_grid + 1} integers (counts, then hand), got {state!r}"
+            )
         arr = arr.astype(np.int64)
         counts, hand = arr[:-1].copy(), int(arr[-1])
         if hand not in (0, 1) or counts.min() < 0 or counts.sum() + hand != self.num_pucks:

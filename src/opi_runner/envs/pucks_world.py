@@ -224,7 +224,9 @@ class PucksWorldEnv(gym.Env):
             if goal_size is not None and goal_size != needed:
                 raise ValueError(f"goal_size of task {task!r} must be None or {needed}, got {goal_size!r}")
             goal_size = needed
-        if not (isinstance(height_noise, (int, float, np.floating)) and math.isfinite(height_noise) and height_noise >= 0):
+        if not (
+            isinstance(height_noise, (int, float, np.floating)) and math.isfinite(height_noise) and height_noise >= 0
+        ):
             raise ValueError(f"height_noise must be a finite number >= 0, got {height_noise!r}")
         if link_slack is None:
             link_slack = default_link_slack(size)
@@ -254,9 +256,7 @@ class PucksWorldEnv(gym.Env):
         )
         self.action_space = spaces.Discrete(size * size)
 
-        self.label_names: tuple[str, ...] | None = (
-            None if task in UNLABELLED_TASKS else label_names(task, goal_size)
-        )
+        self.label_names: tuple[str, ...] | None = None if task in UNLABELLED_TASKS else label_names(task, goal_size)
         # Label ids by stack height: pick from a stack of height h, place onto height h (0 = ground).
         self._pick_label: list[int] = [UNKNOWN_LABEL] * (num_pucks + 2)
         self._place_label: list[int] = [UNKNOWN_LABEL] * (num_pucks + 2)
@@ -347,8 +347,10 @@ class PucksWorldEnv(gym.Env):
                     if stack[-1] == v and (y - py[b]) ** 2 + (x - px[b]) ** 2 < pr[b] * pr[b]:
                         if self.label_names is not None:
                             label = self._place_label[len(stack)]
-                            if self._completing_label >= 0 and len(stack) == 1 and any(
-                                len(s) == 2 for s in self._stacks
+                            if (
+                                self._completing_label >= 0
+                                and len(stack) == 1
+                                and any(len(s) == 2 for s in self._stacks)
                             ):
                                 label = self._completing_label
                         self._place(h, y, x, stack)
@@ -682,7 +684,9 @@ class PucksWorldEnv(gym.Env):
                 if k > 0:
                     for j in (ids[-1], ids[0]):
                         if (y - ys[j]) ** 2 + (x - xs[j]) ** 2 >= rs[j] ** 2:
-                            raise ValueError(f"layout puck {puck!r} is unstable: centre outside the top or bottom below it")
+                            raise ValueError(
+                                f"layout puck {puck!r} is unstable: centre outside the top or bottom below it"
+                            )
                 ids.append(len(rs))
                 ys.append(y)
                 xs.append(x)
@@ -781,9 +785,16 @@ class PucksWorldEnv(gym.Env):
 
 # 3x5 bitmaps of the digits, to print stack heights on the pucks.
 _DIGITS = {
-    "0": "111101101101111", "1": "010110010010111", "2": "111001111100111", "3": "111001111001111",
-    "4": "101101111001001", "5": "111100111001111", "6": "111100111101111", "7": "111001001001001",
-    "8": "111101111101111", "9": "111101111001111",
+    "0": "111101101101111",
+    "1": "010110010010111",
+    "2": "111001111100111",
+    "3": "111001111001111",
+    "4": "101101111001001",
+    "5": "111100111001111",
+    "6": "111100111101111",
+    "7": "111001001001001",
+    "8": "111101111101111",
+    "9": "111101111001111",
 }
 # Fill colour by layer (ground first): a ramp from blue through orange to red and purple.
 _LAYER_COLOURS = np.array(

@@ -94,8 +94,12 @@ class CachedFitClassifier:
             array = np.ascontiguousarray(array)
             digest.update(f"{array.dtype}{array.shape}".encode())
             digest.update(array.tobytes())
-        spec = {"settings": self.settings, "num_blocks": int(num_blocks), "seed": int(seed),
-                "pairs": digest.hexdigest()}
+        spec = {
+            "settings": self.settings,
+            "num_blocks": int(num_blocks),
+            "seed": int(seed),
+            "pairs": digest.hexdigest(),
+        }
         key = stage_key("fit", spec, {"collect": self.dataset_key})
 
         def compute(out: Path) -> None:

@@ -49,14 +49,23 @@ def one_run(run: int, total_steps: int, rebuild_every: int) -> dict:
     env = gym.make("opi/BlocksWorld-v0", goal_position=position, goal_height=height).unwrapped
     config = OPIConfig(ta=0, tc=0.0, max_blocks=100, projection_batch_size=4096)
     result = run_online_abstraction(
-        env, lambda: DecisionTreeBlockClassifier(16, observation_space=env.observation_space),
-        config, total_steps=total_steps, rebuild_every=rebuild_every, seed=run,
+        env,
+        lambda: DecisionTreeBlockClassifier(16, observation_space=env.observation_space),
+        config,
+        total_steps=total_steps,
+        rebuild_every=rebuild_every,
+        seed=run,
     )
     minimal_blocks, optimal = task_reference(position, height)
     return {
-        "run": run, "goal_position": position, "goal_height": height, "rewards": result.rewards,
-        "num_blocks": result.num_blocks, "rebuild_steps": result.rebuild_steps,
-        "minimal_blocks": minimal_blocks, "optimal_reward_per_step": optimal,
+        "run": run,
+        "goal_position": position,
+        "goal_height": height,
+        "rewards": result.rewards,
+        "num_blocks": result.num_blocks,
+        "rebuild_steps": result.rebuild_steps,
+        "minimal_blocks": minimal_blocks,
+        "optimal_reward_per_step": optimal,
     }
 
 
@@ -106,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     seconds = time.time() - started
     args.out.mkdir(parents=True, exist_ok=True)
     write_outputs(runs, spec, args.out, args.scale, seconds)
-    print(f"fig3 ({args.scale}): {len(runs)} runs of {spec['total_steps']} steps in {seconds:.1f} s -> {args.out}/fig3.png")
+    print(
+        f"fig3 ({args.scale}): {len(runs)} runs of {spec['total_steps']} steps in {seconds:.1f} s -> {args.out}/fig3.png"
+    )
     return 0
 
 
@@ -139,8 +150,11 @@ def write_outputs(runs: list[dict], spec: dict, out: Path, scale: str, seconds: 
     ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
     ax.axhline(WOLFE_REWARD_PER_STEP, color="k", ls="--", label=f"Wolfe et al. 2006 ({WOLFE_REWARD_PER_STEP})")
     ax.axhline(optimal, color="g", ls=":", label=f"optimal (exact model, {optimal:.1f})")
-    ax.set(xlabel="time step", ylabel=f"reward per time step (bins of {spec['bin_steps']})",
-           title=f"Blocks world, {len(runs)} runs ({scale})")
+    ax.set(
+        xlabel="time step",
+        ylabel=f"reward per time step (bins of {spec['bin_steps']})",
+        title=f"Blocks world, {len(runs)} runs ({scale})",
+    )
     ax.legend(loc="lower right", fontsize=8)
     found = np.array([r["num_blocks"][-1] for r in runs])
     minimal = np.array([r["minimal_blocks"] for r in runs])

@@ -30,10 +30,21 @@ from opi_runner.pipeline.tracking import finished_runs
 # (a DRN fit at 56x56 costs ~3 CPU minutes, and cells with a low T_a split up to the block cap).
 GRIDS = {
     "smoke": dict(tasks=["pucks_stack2"], ta=[0, 100], tc=[0.9], seeds=1, collect="mixed"),
-    "small": dict(tasks=["pucks_stack2"], ta=[0, 50, 100, 200], tc=[0.5, 0.9, 0.99], seeds=3, collect="mixed",
-                  panels_at=(100, 0.9)),
-    "paper": dict(tasks=["pucks_stack3", "pucks_component3", "pucks_stairs3"], ta=[0, 25, 50, 100, 200],
-                  tc=[0.5, 0.9, 0.95, 0.99, 0.999], seeds=20, collect="dqn"),
+    "small": dict(
+        tasks=["pucks_stack2"],
+        ta=[0, 50, 100, 200],
+        tc=[0.5, 0.9, 0.99],
+        seeds=3,
+        collect="mixed",
+        panels_at=(100, 0.9),
+    ),
+    "paper": dict(
+        tasks=["pucks_stack3", "pucks_component3", "pucks_stairs3"],
+        ta=[0, 25, 50, 100, 200],
+        tc=[0.5, 0.9, 0.95, 0.99, 0.999],
+        seeds=20,
+        collect="dqn",
+    ),
 }
 
 
@@ -55,12 +66,22 @@ def run_grid(scale: str, extra: list[str]) -> int:
     grid, failed = GRIDS[scale], 0
     for task in grid["tasks"]:
         for ta, tc in sweeps(grid):
-            failed += not launch_multirun([
-                f"env={task}", f"collect={grid['collect']}", "classifier=drn", "thresholds=pucks", f"scale={scale}",
-                "stages=[collect,partition,plan]", "pictures=false", "thresholds.ta=" + ",".join(map(str, ta)),
-                "thresholds.tc=" + ",".join(map(str, tc)), f"seed=range({grid['seeds']})",
-                f"tracking.experiment={experiment_name(scale)}", *extra,
-            ])
+            failed += not launch_multirun(
+                [
+                    f"env={task}",
+                    f"collect={grid['collect']}",
+                    "classifier=drn",
+                    "thresholds=pucks",
+                    f"scale={scale}",
+                    "stages=[collect,partition,plan]",
+                    "pictures=false",
+                    "thresholds.ta=" + ",".join(map(str, ta)),
+                    "thresholds.tc=" + ",".join(map(str, tc)),
+                    f"seed=range({grid['seeds']})",
+                    f"tracking.experiment={experiment_name(scale)}",
+                    *extra,
+                ]
+            )
     return failed
 
 
@@ -68,8 +89,12 @@ def runs_from_mlflow(uri: str, experiment: str) -> list[dict]:
     """FINISHED planning runs: {"env", "ta", "tc", "reward"}."""
     found = finished_runs(uri, experiment, "run `fig5 run` first")
     return [
-        {"env": r.data.params["env.name"], "ta": int(r.data.params["thresholds.ta"]),
-         "tc": float(r.data.params["thresholds.tc"]), "reward": r.data.metrics["plan/mean_episode_reward"]}
+        {
+            "env": r.data.params["env.name"],
+            "ta": int(r.data.params["thresholds.ta"]),
+            "tc": float(r.data.params["thresholds.tc"]),
+            "reward": r.data.metrics["plan/mean_episode_reward"],
+        }
         for r in found
         if "plan/mean_episode_reward" in r.data.metrics
     ]
@@ -110,8 +135,14 @@ def write_outputs(
         for axis, key, fixed, label in ((ax, 0, best_tc, "T_c"), (bx, 1, best_ta, "T_a")):
             xs = sorted({k[key] for k in cells if k[1 - key] == fixed})
             ys = [cells[(x, fixed) if key == 0 else (fixed, x)] for x in xs]
-            axis.errorbar(xs, [y[0] for y in ys], yerr=[y[1] for y in ys], marker="o", capsize=3,
-                          label=f"{env.removeprefix('pucks_')} ({label}={fixed})")
+            axis.errorbar(
+                xs,
+                [y[0] for y in ys],
+                yerr=[y[1] for y in ys],
+                marker="o",
+                capsize=3,
+                label=f"{env.removeprefix('pucks_')} ({label}={fixed})",
+            )
     ax.set(xlabel="block size threshold T_a", ylabel="mean episode reward of planning (max 10)", ylim=(-0.3, 10.5))
     bx.set(xlabel="confidence threshold T_c")
     for axis in (ax, bx):

@@ -71,7 +71,9 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 
-    seed_everything(run_cfg.seed, run_cfg.threads, uses_torch=run_cfg.classifier.name == "drn" or run_cfg.collect.name == "dqn")
+    seed_everything(
+        run_cfg.seed, run_cfg.threads, uses_torch=run_cfg.classifier.name == "drn" or run_cfg.collect.name == "dqn"
+    )
     resolved = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(resolved, dict)
     identity = {k: v for k, v in resolved.items() if k not in ("tracking", "pictures", "resume")}

@@ -48,7 +48,9 @@ def preflight(cfg: RunConfig) -> None:
     if cfg.classifier.name == "drn" and not pucks:
         raise ConfigError(f"classifier=drn needs the pucks world's image observations; env={cfg.env.name} has none")
     if cfg.collect.name == "dqn" and not pucks:
-        raise ConfigError(f"collect=dqn is the pucks world's fully convolutional DQN; env={cfg.env.name} is not a pucks env")
+        raise ConfigError(
+            f"collect=dqn is the pucks world's fully convolutional DQN; env={cfg.env.name} is not a pucks env"
+        )
     if cfg.collect.name == "mixed":
         env = make_env(cfg.env)
         has_mask = hasattr(env.unwrapped, "successful_action_mask")
@@ -57,8 +59,14 @@ def preflight(cfg: RunConfig) -> None:
             raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")
 
 
-def _pictures(cfg: RunConfig, collected: StageResult, partitioned: StageResult, planned: StageResult | None,
-              tracker: Tracker, out_dir: Path) -> None:
+def _pictures(
+    cfg: RunConfig,
+    collected: StageResult,
+    partitioned: StageResult,
+    planned: StageResult | None,
+    tracker: Tracker,
+    out_dir: Path,
+) -> None:
     """Learning curve, quotient graph and (pucks) the predicted blocks over a state."""
     from opi_runner import viz
 
@@ -89,8 +97,12 @@ def _pictures(cfg: RunConfig, collected: StageResult, partitioned: StageResult, 
             size = state["image"].shape[-1]
             path = out_dir / f"partition_hand{hand}.png"
             viz.plot_pucks_partition(
-                state["image"][0, 0], hand, blocks[0].reshape(size, size), confidence[0].reshape(size, size),
-                path=path, num_blocks=result.num_blocks,  # same colour per block in both pictures
+                state["image"][0, 0],
+                hand,
+                blocks[0].reshape(size, size),
+                confidence[0].reshape(size, size),
+                path=path,
+                num_blocks=result.num_blocks,  # same colour per block in both pictures
             )
             tracker.log_artifact(path, "pictures")
 
@@ -150,7 +162,11 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
 
         series = json.loads((transferred.path / "series.json").read_text())
         path = out_dir / "transfer_learning_curve.png"
-        viz.plot_learning_curve(series["step"], series["success"], path,
-                                title=f"{cfg.transfer.name}, {cfg.transfer.method}: success per episode")
+        viz.plot_learning_curve(
+            series["step"],
+            series["success"],
+            path,
+            title=f"{cfg.transfer.name}, {cfg.transfer.method}: success per episode",
+        )
         tracker.log_artifact(path, "pictures")
     return summary

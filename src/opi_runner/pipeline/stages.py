@@ -72,8 +72,7 @@ def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
     try:
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ConfigError(
-                f"{key}.id={env_cfg.id!r} has action space {env.action_space}; "
-                "OPI needs a Discrete action space"
+                f"{key}.id={env_cfg.id!r} has action space {env.action_space}; OPI needs a Discrete action space"
             )
     finally:
         env.close()
@@ -251,8 +250,13 @@ def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> St
 
             dqn_cfg = dqn_config(cfg, cfg.collect.steps)
             store, model, info = collect_with_dqn(
-                cfg.env.id, dict(cfg.env.kwargs), dqn_cfg, seed=cfg.seed,
-                last_n=cfg.collect.last_n, device=cfg.device, progress=show_progress(),
+                cfg.env.id,
+                dict(cfg.env.kwargs),
+                dqn_cfg,
+                seed=cfg.seed,
+                last_n=cfg.collect.last_n,
+                device=cfg.device,
+                progress=show_progress(),
             )
             model.save(out / "dqn.zip")
             series = {k: list(map(float, v)) for k, v in info.items() if isinstance(v, (list, tuple, np.ndarray))}
@@ -299,9 +303,15 @@ def make_classifier_factory(cfg: RunConfig, env: Any):
         raise ConfigError(f"classifier=drn needs an image observation (the pucks world); env={cfg.env.name} has none")
     d = cfg.classifier.drn
     return lambda: classifiers.DRNBlockClassifier(
-        filters=d.width, steps=d.steps, batch_size=d.batch_size, learning_rate=d.learning_rate,
-        weight_decay=d.weight_decay, eval_every=d.eval_every, predict_batch_size=cfg.classifier.projection_batch_size,
-        device=cfg.device, verbose=show_progress(),
+        filters=d.width,
+        steps=d.steps,
+        batch_size=d.batch_size,
+        learning_rate=d.learning_rate,
+        weight_decay=d.weight_decay,
+        eval_every=d.eval_every,
+        predict_batch_size=cfg.classifier.projection_batch_size,
+        device=cfg.device,
+        verbose=show_progress(),
     )
 
 
@@ -318,8 +328,12 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
         env = make_env(cfg.env)
         t = cfg.thresholds
         opi_cfg = OPIConfig(
-            ta=t.ta, tc=t.tc, max_blocks=t.max_blocks, max_iterations=t.max_iterations,
-            ta_counts=t.ta_counts, projection_batch_size=cfg.classifier.projection_batch_size,
+            ta=t.ta,
+            tc=t.tc,
+            max_blocks=t.max_blocks,
+            max_iterations=t.max_iterations,
+            ta_counts=t.ta_counts,
+            projection_batch_size=cfg.classifier.projection_batch_size,
         )
         make_classifier = make_classifier_factory(cfg, env)
         if cfg.classifier.name == "drn" and cfg.classifier.cache_fits:
@@ -422,7 +436,12 @@ def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> S
         env.close()
         (out / "metrics.json").write_text(json.dumps(metrics))
         (out / "episodes.json").write_text(
-            json.dumps({"reward": list(map(float, evaluation.episode_rewards)), "length": list(map(int, evaluation.episode_lengths))})
+            json.dumps(
+                {
+                    "reward": list(map(float, evaluation.episode_rewards)),
+                    "length": list(map(int, evaluation.episode_lengths)),
+                }
+            )
         )
         with open(out / "quotient.pkl", "wb") as fh:
             pickle.dump(quotient, fh)
@@ -445,11 +464,19 @@ def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, pa
         result = load_partition(partitioned)
         source_dqn = collected.path / "dqn.zip"
         trained = train_on_target(
-            cfg.transfer.method, target.id, dict(target.kwargs), dqn_config(cfg, cfg.transfer.steps),
-            steps=cfg.transfer.steps, seed=cfg.seed,
-            source_quotient=QuotientMDP.from_partition(result), source_classifier=result.classifier,
-            source_tc=cfg.thresholds.tc, source_dqn_path=source_dqn if source_dqn.exists() else None,
-            device=cfg.device, progress=show_progress(), stop_at_target=cfg.transfer.stop_at_target,
+            cfg.transfer.method,
+            target.id,
+            dict(target.kwargs),
+            dqn_config(cfg, cfg.transfer.steps),
+            steps=cfg.transfer.steps,
+            seed=cfg.seed,
+            source_quotient=QuotientMDP.from_partition(result),
+            source_classifier=result.classifier,
+            source_tc=cfg.thresholds.tc,
+            source_dqn_path=source_dqn if source_dqn.exists() else None,
+            device=cfg.device,
+            progress=show_progress(),
+            stop_at_target=cfg.transfer.stop_at_target,
         )
         metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
         (out / "metrics.json").write_text(json.dumps(metrics))

@@ -132,9 +132,11 @@ def _paper_text(value: tuple[float, float] | None) -> str:
 def write_tables(cells: dict[str, dict[str, Cell]], out: Path, scale: str) -> list[list[str]]:
     """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows."""
     out.mkdir(parents=True, exist_ok=True)
-    header = ["pair", "trials"] + [f"{METHOD_TITLES[m]} (ours)" for m in METHODS] + [
-        f"{METHOD_TITLES[m]} (paper)" for m in METHODS
-    ]
+    header = (
+        ["pair", "trials"]
+        + [f"{METHOD_TITLES[m]} (ours)" for m in METHODS]
+        + [f"{METHOD_TITLES[m]} (paper)" for m in METHODS]
+    )
     rows, md, tex = [], [], []
     for pair, (_, _, title) in PAIRS.items():
         cell = cells.get(pair, {m: Cell([]) for m in METHODS})
@@ -174,14 +176,25 @@ def run_pairs(scale: str, trials: int, pairs: list[str], extra: list[str]) -> in
     failed = 0
     for pair in pairs:
         source = PAIRS[pair][0]
-        failed += not launch_multirun(["+sweep=table1_methods", f"env={source}", f"transfer={pair}", f"scale={scale}",
-                                       f"seed=range({trials})", f"tracking.experiment={experiment_name(scale)}", *extra])
+        failed += not launch_multirun(
+            [
+                "+sweep=table1_methods",
+                f"env={source}",
+                f"transfer={pair}",
+                f"scale={scale}",
+                f"seed=range({trials})",
+                f"tracking.experiment={experiment_name(scale)}",
+                *extra,
+            ]
+        )
     return failed
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = report_parser(__doc__, TRIALS)
-    parser.add_argument("--trials", type=int, default=None, help="trials per method (default: 10 paper, 5 small, 1 smoke)")
+    parser.add_argument(
+        "--trials", type=int, default=None, help="trials per method (default: 10 paper, 5 small, 1 smoke)"
+    )
     parser.add_argument("--pairs", nargs="*", default=list(PAIRS), choices=list(PAIRS))
     args = parser.parse_intermixed_args(argv)
     failed = 0
@@ -190,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         failed = run_pairs(args.scale, args.trials or TRIALS[args.scale], args.pairs, extra)
         if failed:
             print(f"{failed} pair(s) had failing jobs; rerun to retry them (finished jobs are skipped)")
-    rows = write_tables(collect_cells(runs_from_mlflow(args.tracking_uri, experiment_name(args.scale))), args.out, args.scale)
+    rows = write_tables(
+        collect_cells(runs_from_mlflow(args.tracking_uri, experiment_name(args.scale))), args.out, args.scale
+    )
     print((args.out / "table1.md").read_text())
     print(f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows)")
     return 1 if failed else 0

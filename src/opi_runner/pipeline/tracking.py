@@ -88,7 +88,11 @@ def git_state(root: Path) -> dict[str, str]:
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root, capture_output=True, text=True, timeout=10, check=True,
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
         ).stdout.strip()
         return {"git.commit": commit, "git.dirty": str(bool(dirty)).lower()}
     except (OSError, subprocess.SubprocessError):
