@@ -9,5 +9,10 @@ drn:
   batch_size: 64
   learning_rate: 0.1
   weight_decay: 1.0e-4
-  width: 32
+  filters: 32
+  momentum: 0.9
+  val_fraction: 0.2
   eval_every: 100
+  oversample: true
+  calibrate: true
+  train_eval_samples: 2000

@@ -5,6 +5,8 @@ name: dqn
 steps: ${env.collect_steps.${scale.name}}
 last_n: 20000
 dqn:
+  # The collection budget (the transfer stage's DQN trains for transfer.steps instead).
+  total_steps: ${collect.steps}
   optimizer: adam
   learning_rate: 1.0e-4
   momentum: 0.9
@@ -18,6 +20,7 @@ dqn:
   exploration_initial_eps: 1.0
   exploration_final_eps: 0.1
   exploration_steps: 40000
+  max_grad_norm: 10.0
   n_envs: 1
   second_stride: 2
   # null: the paper's layers (with second_stride); or [[filters, kernel, stride], ...].

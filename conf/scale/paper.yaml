@@ -7,7 +7,7 @@ scale:
 plan:
   episodes: 50
 classifier:
-  drn: {steps: 1500, width: 32, eval_every: 100, batch_size: 64}
+  drn: {steps: 1500, filters: 32, eval_every: 100, batch_size: 64}
 collect:
   dqn: {exploration_steps: 40000, buffer_size: 10000, second_stride: 2}
 transfer:

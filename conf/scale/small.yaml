@@ -12,7 +12,7 @@ scale:
 plan:
   episodes: 50
 classifier:
-  drn: {steps: 300, width: 16, eval_every: 50, batch_size: 64}
+  drn: {steps: 300, filters: 16, eval_every: 50, batch_size: 64}
 collect:
   dqn:
     exploration_steps: 2500

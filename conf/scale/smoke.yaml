@@ -6,7 +6,7 @@ scale:
 plan:
   episodes: 5
 classifier:
-  drn: {steps: 30, width: 16, eval_every: 10, batch_size: 32}
+  drn: {steps: 30, filters: 16, eval_every: 10, batch_size: 32}
 collect:
   last_n: 20000
   # One update every 4 steps: CPU seconds, not learning, are what smoke needs.

@@ -7,3 +7,5 @@ max_iterations: 50
 # "all" counts every transition against T_a (the paper's words); "confident" counts only
 # transitions whose next state is predicted with confidence >= T_c (the reference code).
 ta_counts: all
+# States per classifier call in State Projection: the classifier's choice.
+projection_batch_size: ${classifier.projection_batch_size}

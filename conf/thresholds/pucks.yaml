@@ -6,3 +6,5 @@ tc: 0.9
 max_blocks: ${env.max_blocks}
 max_iterations: 20
 ta_counts: all
+# States per classifier call in State Projection: the classifier's choice.
+projection_batch_size: ${classifier.projection_batch_size}

@@ -30,7 +30,8 @@ TaCounts = Literal["all", "confident"]
 
 @dataclass(frozen=True)
 class OPIConfig:
-    """Parameters of Online Partition Iteration.
+    """Parameters of Online Partition Iteration; also the schema of the ``thresholds`` config
+    group (:mod:`opi_runner.pipeline.schema`).
 
     :param ta: block size threshold T_a: a split is accepted only when both new blocks hold
         more than ``ta`` transitions.
@@ -49,7 +50,8 @@ class OPIConfig:
     tc: float = 0.0
     max_blocks: int = 10
     max_iterations: int = 50
-    ta_counts: TaCounts = "all"
+    # One of TaCounts (typed str: OmegaConf, which checks the config against it, has no Literal).
+    ta_counts: str = "all"
     projection_batch_size: int = 256
 
     def __post_init__(self) -> None:

@@ -1,7 +1,8 @@
-"""State-action classifiers for OPI: the interface, tabular models and (lazily) the DRN.
+"""State-action classifiers for OPI: the interface, tabular models and the DRN.
 
-The tabular classifiers import only scikit-learn. Neural classifiers are imported on first
-attribute access so that tabular runs never import torch.
+Every classifier is imported on first attribute access (PEP 562): tabular runs never import
+torch, and validating a config (which needs only :class:`DRNConfig`) imports neither torch
+nor scikit-learn.
 """
 
 from __future__ import annotations
@@ -10,22 +11,19 @@ import importlib
 from typing import Any
 
 from opi_runner.classifiers.base import StateActionClassifier
-from opi_runner.classifiers.tabular import (
-    DecisionTreeBlockClassifier,
-    NearestNeighbourBlockClassifier,
-    TabularBlockClassifier,
-)
+from opi_runner.classifiers.drn_config import DRNConfig
 
-# name -> module holding it, imported on first access (PEP 562). Neural classifiers go here.
+# name -> module holding it, imported on first access (PEP 562).
 _LAZY: dict[str, str] = {
+    "TabularBlockClassifier": "opi_runner.classifiers.tabular",
+    "DecisionTreeBlockClassifier": "opi_runner.classifiers.tabular",
+    "NearestNeighbourBlockClassifier": "opi_runner.classifiers.tabular",
     "DRNBlockClassifier": "opi_runner.classifiers.drn",
 }
 
 __all__ = [
     "StateActionClassifier",
-    "TabularBlockClassifier",
-    "DecisionTreeBlockClassifier",
-    "NearestNeighbourBlockClassifier",
+    "DRNConfig",
     *_LAZY,
 ]
 

@@ -15,8 +15,10 @@ softmax with temperature scaling (Guo et al., 2017).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 import warnings
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +29,7 @@ from sklearn.model_selection import train_test_split
 from torch import nn
 
 from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.classifiers.drn_config import DRNConfig, check_int
 from opi_runner.spaces_util import Observations
 
 __all__ = [
@@ -223,74 +226,28 @@ class DRNBlockClassifier(StateActionClassifier):
     is the pixel ``divmod(a, S)``. A fresh network is built on every ``fit``; on a CPU the
     same seed gives the same model (CUDA convolution kernels need not be deterministic).
 
-    :param filters: filter cap of the network (paper 32; 16 is as accurate and faster).
-    :param steps: training steps per ``fit`` (paper 1500).
-    :param batch_size: training batch size (paper 64).
-    :param learning_rate: initial learning rate (paper 0.1); divided by 10 at 1/3 and 2/3
-        of ``steps``.
-    :param momentum: SGD momentum (paper 0.9).
-    :param weight_decay: L2 weight decay (paper 1e-4).
-    :param val_fraction: stratified held-out fraction for model selection and temperature
-        scaling (paper 0.2); 0 disables both.
-    :param eval_every: evaluate balanced held-out accuracy every this many steps (and at
-        the end) and keep the best weights.
-    :param oversample: oversample minority blocks to the size of the largest.
-    :param calibrate: fit a softmax temperature on the held-out split.
+    :param settings: training settings (:class:`DRNConfig`, the schema of ``classifier.drn``);
+        keyword arguments override single fields of it (``filters=16``).
     :param predict_batch_size: states per forward pass when predicting.
-    :param train_eval_samples: size of the random training subset the reported training
-        accuracy is measured on (``None``: all of it); a full pass over 16 000 images is
-        minutes on a CPU at 112x112.
     :param device: ``"auto"`` (CUDA when available, else CPU) or a torch device string.
     :param verbose: print progress of every evaluation.
     """
 
     def __init__(
         self,
+        settings: DRNConfig | None = None,
         *,
-        filters: int = 32,
-        steps: int = 1500,
-        batch_size: int = 64,
-        learning_rate: float = 0.1,
-        momentum: float = 0.9,
-        weight_decay: float = 1e-4,
-        val_fraction: float = 0.2,
-        eval_every: int = 100,
-        oversample: bool = True,
-        calibrate: bool = True,
         predict_batch_size: int = 64,
-        train_eval_samples: int | None = 2000,
         device: str = "auto",
         verbose: bool = False,
+        **overrides: Any,
     ) -> None:
-        _check_int("filters", filters, 1)
-        _check_int("steps", steps, 1)
-        _check_int("batch_size", batch_size, 1)
-        _check_int("eval_every", eval_every, 1)
-        _check_int("predict_batch_size", predict_batch_size, 1)
-        if train_eval_samples is not None:
-            _check_int("train_eval_samples", train_eval_samples, 1)
-        if not learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {learning_rate}")
-        if not 0 <= momentum < 1:
-            raise ValueError(f"momentum must be in [0, 1), got {momentum}")
-        if not weight_decay >= 0:
-            raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
-        if not 0 <= val_fraction < 1:
-            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        self.filters = filters
-        self.steps = steps
-        self.batch_size = batch_size
-        self.learning_rate = learning_rate
-        self.momentum = momentum
-        self.weight_decay = weight_decay
-        self.val_fraction = val_fraction
-        self.eval_every = eval_every
-        self.oversample = oversample
-        self.calibrate = calibrate
+        # DRNConfig checks every training setting (one place for the library and the config).
+        self.settings = dataclasses.replace(settings or DRNConfig(), **overrides)
+        check_int("predict_batch_size", predict_batch_size, 1)
         self.predict_batch_size = predict_batch_size
-        self.train_eval_samples = train_eval_samples
         self.device = _resolve_device(device)
-        self.memory_format = memory_format_for(filters)
+        self.memory_format = memory_format_for(self.settings.filters)
         self.verbose = verbose
 
         self.network_: DilatedResidualNetwork | None = None
@@ -324,6 +281,7 @@ class DRNBlockClassifier(StateActionClassifier):
             ``val_balanced_accuracy``, ``val_accuracy``, ``temperature``, ``val_nll``
             (before calibration), ``val_nll_calibrated``, ``best_step``, ``seconds``.
         """
+        s = self.settings
         start = time.perf_counter()
         images, hand = self._check_states(states)
         size = images.shape[-1]
@@ -354,27 +312,27 @@ class DRNBlockClassifier(StateActionClassifier):
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            network = DilatedResidualNetwork(num_blocks, self.filters, images.shape[1])
+            network = DilatedResidualNetwork(num_blocks, s.filters, images.shape[1])
         network.to(self.device, memory_format=self.memory_format)
         self.network_ = network
 
-        train_idx, val_idx = stratified_split(labels, self.val_fraction, seed)
-        order_pool = train_idx[oversample_indices(labels[train_idx], rng)] if self.oversample else train_idx
+        train_idx, val_idx = stratified_split(labels, s.val_fraction, seed)
+        order_pool = train_idx[oversample_indices(labels[train_idx], rng)] if s.oversample else train_idx
 
         optimizer = torch.optim.SGD(
-            network.parameters(), lr=self.learning_rate, momentum=self.momentum, weight_decay=self.weight_decay
+            network.parameters(), lr=s.learning_rate, momentum=s.momentum, weight_decay=s.weight_decay
         )
         best_score, best_step, best_state = -np.inf, 0, None
         order = rng.permutation(order_pool)
         cursor = 0
-        for step in range(1, self.steps + 1):
-            lr = step_learning_rate(step, self.steps, self.learning_rate)
+        for step in range(1, s.steps + 1):
+            lr = step_learning_rate(step, s.steps, s.learning_rate)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            if cursor + self.batch_size > len(order):
+            if cursor + s.batch_size > len(order):
                 order, cursor = rng.permutation(order_pool), 0
-            batch = order[cursor : cursor + self.batch_size]
-            cursor += self.batch_size
+            batch = order[cursor : cursor + s.batch_size]
+            cursor += s.batch_size
 
             network.train()
             logits = self._logits_at(images[batch], hand[batch], actions[batch])
@@ -383,18 +341,18 @@ class DRNBlockClassifier(StateActionClassifier):
             loss.backward()
             optimizer.step()
 
-            if len(val_idx) and (step % self.eval_every == 0 or step == self.steps):
+            if len(val_idx) and (step % s.eval_every == 0 or step == s.steps):
                 val_logits = self._eval_logits(images, hand, actions, val_idx)
                 score = _balanced_accuracy(labels[val_idx], val_logits.argmax(axis=1))
                 if self.verbose:
-                    print(f"[drn] step {step}/{self.steps} lr {lr:g} loss {loss.item():.4f} val bacc {score:.4f}")
+                    print(f"[drn] step {step}/{s.steps} lr {lr:g} loss {loss.item():.4f} val bacc {score:.4f}")
                 if score >= best_score:  # ties: prefer the later, lower-learning-rate weights
                     best_score, best_step = score, step
                     best_state = copy.deepcopy(network.state_dict())
         if best_state is not None:
             network.load_state_dict(best_state)
         else:
-            best_step = self.steps
+            best_step = s.steps
         network.eval()
 
         metrics: dict[str, float] = {"best_step": float(best_step)}
@@ -403,7 +361,7 @@ class DRNBlockClassifier(StateActionClassifier):
             val_labels = labels[val_idx]
             metrics["val_balanced_accuracy"] = _balanced_accuracy(val_labels, val_logits.argmax(axis=1))
             metrics["val_accuracy"] = float(np.mean(val_logits.argmax(axis=1) == val_labels))
-            if self.calibrate:
+            if s.calibrate:
                 temperature, before, after = fit_temperature(val_logits, val_labels)
             else:
                 temperature, before = 1.0, _nll(val_logits, val_labels, 1.0)
@@ -414,8 +372,8 @@ class DRNBlockClassifier(StateActionClassifier):
             metrics["temperature"] = 1.0
 
         subset = train_idx
-        if self.train_eval_samples is not None and len(subset) > self.train_eval_samples:
-            subset = np.sort(rng.choice(train_idx, self.train_eval_samples, replace=False))
+        if s.train_eval_samples is not None and len(subset) > s.train_eval_samples:
+            subset = np.sort(rng.choice(train_idx, s.train_eval_samples, replace=False))
         train_logits = self._eval_logits(images, hand, actions, subset)
         metrics["accuracy"] = float(np.mean(train_logits.argmax(axis=1) == labels[subset]))
         metrics["seconds"] = time.perf_counter() - start
@@ -527,11 +485,6 @@ def _balanced_accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> float:
         # Predicting a block absent from the held-out labels is a legitimate error, not a bug.
         warnings.simplefilter("ignore")
         return float(balanced_accuracy_score(y_true, y_pred))
-
-
-def _check_int(name: str, value: int, minimum: int) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
 def _resolve_device(device: str) -> torch.device:

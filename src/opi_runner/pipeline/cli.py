@@ -7,8 +7,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from opi_runner.pipeline.schema import ConfigError, RunConfig, unknown_key_error
+
 # `group.key=A,B,other=C`: a second `key=` inside one override's value.
-_JOINED_SWEEP = re.compile(r"^(?P<key>[\w.]+)=(?P<values>[^=\s]*?),(?P<other>[A-Za-z_][\w]*)=(?P<rest>.*)$")
+_JOINED_SWEEP = re.compile(r"^(?P<key>[\w.]+)=(?P<values>[^=\s]*?),(?P<other>[A-Za-z_][\w.]*)=(?P<rest>.*)$")
 
 
 def joined_sweep_hint(argv: Sequence[str]) -> str | None:
@@ -24,22 +26,129 @@ def joined_sweep_hint(argv: Sequence[str]) -> str | None:
         if not match:
             continue
         key, values, other, rest = match["key"], match["values"], match["other"], match["rest"]
-        group = key.rsplit(".", 1)[0] + "." if "." in key else ""
+        group = key.rsplit(".", 1)[0] + "." if "." in key and "." not in other else ""
         fixed = f"{key}={values} {group}{other}={rest}"
+        args = [a if a != arg else fixed for a in argv if a not in ("-m", "--multirun")]
         return (
             f"error: '{arg}' puts two keys in one argument. Hydra sweeps one key per argument:\n"
-            f"    python run.py -m {fixed}\n"
+            f"    python run.py -m {' '.join(args)}\n"
             f"(every combination of the listed values runs as one job of the grid)"
         )
     return None
 
 
+_PREFIX = {"ADD": "+", "FORCE_ADD": "++", "DEL": "~", "CHANGE": ""}
+
+
+def _first_line(text: str) -> str:
+    return str(text).strip().splitlines()[0] if str(text).strip() else ""
+
+
+def _composition_error(exc: Exception, overrides: Sequence[str]) -> ConfigError:
+    """Hydra's composition error as one line naming the key (and, for an unknown key, the
+    valid keys of its group instead of Hydra's "use +key" advice)."""
+    from hydra.errors import MissingConfigException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    cause = exc.__cause__
+    if isinstance(cause, (ConfigAttributeError, ConfigKeyError)) and getattr(cause, "full_key", None):
+        return unknown_key_error(cause.full_key)
+    if isinstance(exc, MissingConfigException):
+        text = str(exc).split("\nConfig search path")[0]
+        found = re.search(r"Could not find '([^']+)'", text)
+        options = re.search(r"Available options in '([^']+)':\n((?:\t.*\n?)*)", text)
+        if found and options:
+            names = ", ".join(o.strip() for o in options[2].split("\n") if o.strip())
+            return ConfigError(f"no config {found[1]!r}. Available options in {options[1]!r}: {names}")
+        return ConfigError(" ".join(text.split()))
+    merging = re.match(r"Error merging override (.*)", _first_line(str(exc)))
+    if merging and cause is not None:
+        return ConfigError(f"{merging[1]} is not allowed: {_first_line(getattr(cause, 'msg', cause))}")
+    return ConfigError(_first_line(str(exc)) + (f": {_first_line(getattr(cause, 'msg', cause))}" if cause else ""))
+
+
+def compose_checked(overrides: Sequence[str]) -> RunConfig:
+    """Compose ``conf/config.yaml`` with ``overrides`` and load it as the job would.
+
+    :raises ConfigError: a Hydra composition error, an unknown key or a value out of range.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from opi_runner.pipeline.checks import load_config
+    from opi_runner.pipeline.paths import project_root
+
+    with initialize_config_dir(config_dir=str(project_root() / "conf"), version_base="1.3"):
+        try:
+            cfg = compose(config_name="config", overrides=list(overrides))
+        except (HydraException, OmegaConfBaseException) as exc:
+            raise _composition_error(exc, overrides) from None
+    return load_config(cfg)
+
+
+def _job_overrides(overrides: Sequence[str], multirun: bool) -> list[list[str]]:
+    """The override lists to check: the command's own, or for a sweep each swept value once
+    (the other swept keys at their first value), so a bad value anywhere in a grid is found
+    before any job starts."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    parsed = []
+    for arg in overrides:
+        try:
+            parsed.append(parser.parse_override(arg))
+        except HydraException as exc:
+            raise ConfigError(f"cannot parse {arg!r}: {_first_line(str(exc))}") from None
+    values: list[list[str]] = []
+    for override in parsed:
+        if override.is_sweep_override():
+            if not multirun:
+                raise ConfigError(
+                    f"{override.input_line} lists several values: sweep them with -m, or write a list as [a,b]"
+                )
+            try:
+                swept = list(override.sweep_string_iterator())
+            except Exception:  # noqa: BLE001 - glob() needs Hydra's config loader: the job checks it
+                swept = []
+            key = _PREFIX[override.type.name] + override.get_key_element()
+            values.append([f"{key}={v}" for v in swept])
+        else:
+            values.append([override.input_line])
+    swept = [v for v in values if v]
+    first = [v[0] for v in swept]
+    jobs = [first]
+    for i, options in enumerate(swept):
+        jobs += [first[:i] + [option] + first[i + 1 :] for option in options[1:]]
+    return jobs
+
+
+def check_overrides(argv: Sequence[str]) -> None:
+    """Compose and validate the command's job(s) before Hydra starts (no MLflow run, no
+    compute); Hydra's own flags (``--help``, ``--cfg``, ``-cn``) are left to Hydra.
+
+    :raises ConfigError: naming the key and what is allowed.
+    """
+    flags = [a for a in argv if a.startswith("-")]
+    if any(f not in ("-m", "--multirun") for f in flags):
+        return
+    overrides = [a for a in argv if not a.startswith("-")]
+    for job in _job_overrides(overrides, multirun=bool(flags)):
+        compose_checked(job)
+
+
 def check_argv(argv: Sequence[str]) -> None:
-    """Exit with a hint (status 2) for argument forms Hydra would reject with a bare parser error."""
+    """Exit with one ``error:`` line (status 2) for arguments that cannot make a valid job."""
     hint = joined_sweep_hint(argv)
     if hint:
         print(hint, file=sys.stderr)
         raise SystemExit(2)
+    try:
+        check_overrides(argv)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def launch_multirun(overrides: Sequence[str]) -> bool:

@@ -11,8 +11,9 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from opi_runner.pipeline import tracking
+from opi_runner.pipeline.checks import ERROR_TAG, WARNING_TAG, load_config, preflight, result_warnings
 from opi_runner.pipeline.paths import project_root
-from opi_runner.pipeline.schema import ConfigError, RunConfig, validate
+from opi_runner.pipeline.schema import ConfigError, RunConfig
 
 log = logging.getLogger("opi_runner")
 
@@ -48,28 +49,15 @@ def seed_everything(seed: int, threads: int, uses_torch: bool) -> None:
         torch.set_num_threads(threads)
 
 
-def load_config(cfg: DictConfig) -> RunConfig:
-    """Typed config object (types were checked at composition) with every range validated."""
-    obj = OmegaConf.to_object(cfg)
-    assert isinstance(obj, RunConfig)
-    validate(obj)
-    return obj
-
-
 def run_job(cfg: DictConfig) -> dict[str, float]:
     """Entry of every Hydra job. Config errors exit with status 2 and no traceback in a single
     run; in a multirun they fail that job only (the sweep goes on)."""
     runtime = _hydra_runtime()
     try:
         run_cfg = load_config(cfg)
-        from opi_runner.pipeline.pipeline import preflight
-
-        preflight(run_cfg)
+        warnings = preflight(run_cfg)
     except ConfigError as exc:
-        if runtime["multirun"]:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+        _config_error(exc, runtime["multirun"])
 
     seed_everything(
         run_cfg.seed, run_cfg.threads, uses_torch=run_cfg.classifier.name == "drn" or run_cfg.collect.name == "dqn"
@@ -82,7 +70,10 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
     from opi_runner.pipeline.pipeline import run_pipeline
 
     if not run_cfg.tracking.enabled:
-        return run_pipeline(run_cfg, tracking.NullTracker(), runtime["output_dir"])
+        summary = run_pipeline(run_cfg, tracking.NullTracker(), runtime["output_dir"])
+        for warning in warnings + result_warnings(run_cfg, summary):
+            print(f"warning: {warning}", file=sys.stderr)
+        return summary
 
     t = run_cfg.tracking
     experiment_id = tracking.setup_experiment(t.uri, t.artifact_root, t.experiment)
@@ -105,11 +96,28 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         tracker.log_params(tracking.flatten(identity))
         tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config/config.yaml")
         tracker.log_text("\n".join(runtime["overrides"]) + "\n", "config/overrides.txt")
-        summary = run_pipeline(run_cfg, tracker, runtime["output_dir"])
+        try:
+            summary = run_pipeline(run_cfg, tracker, runtime["output_dir"])
+        except ConfigError as exc:  # found after compute started (e.g. a dataset OPI cannot split)
+            tracker.set_tags({ERROR_TAG: str(exc)})
+            _config_error(exc, runtime["multirun"])
         summary["job/seconds"] = time.time() - started
         tracker.log_metrics({"job/seconds": summary["job/seconds"]})
+        warnings += result_warnings(run_cfg, summary)
+        if warnings:
+            tracker.set_tags({WARNING_TAG: "; ".join(warnings)})
     _report(run_cfg, summary, t.uri, experiment_id, tracker.run_id)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     return summary
+
+
+def _config_error(exc: ConfigError, multirun: bool) -> None:
+    """A single run exits with status 2 and one ``error:`` line; a multirun fails this job only."""
+    if multirun:
+        raise exc
+    print(f"error: {exc}", file=sys.stderr)
+    raise SystemExit(2) from None
 
 
 def _report(cfg: RunConfig, summary: dict[str, float], uri: str, experiment_id: str, run_id: str | None) -> None:

@@ -1,4 +1,4 @@
-"""The job's pipeline: preflight checks, then the selected stages, each through the cache."""
+"""The job's pipeline: the selected stages, each through the cache (checks.preflight ran before)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from opi_runner.pipeline.cache import StageCache
-from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.pipeline.checks import check_collected
+from opi_runner.pipeline.schema import RunConfig
 from opi_runner.pipeline.stages import (
     StageResult,
-    check_cached_inputs,
-    check_env,
     collect_series,
     collect_stage,
     load_partition,
@@ -27,36 +26,6 @@ from opi_runner.pipeline.stages import (
 from opi_runner.pipeline.tracking import Tracker
 
 log = logging.getLogger("opi_runner")
-
-
-def preflight(cfg: RunConfig) -> None:
-    """Every check that needs no compute: envs build, choices fit together."""
-    check_env(cfg.env)
-    check_cached_inputs(cfg, StageCache(cfg.cache_dir))
-    if cfg.transfer.method != "none" and "transfer" in cfg.stages:
-        if cfg.transfer.source != cfg.env.name:
-            raise ConfigError(
-                f"transfer={cfg.transfer.name} transfers from {cfg.transfer.source}, but env={cfg.env.name}; "
-                f"run it with env={cfg.transfer.source}"
-            )
-        if cfg.transfer.target_env is None:
-            raise ConfigError("transfer.target_env is missing; pick a pair, e.g. transfer=stack2_to_stack3")
-        check_env(cfg.transfer.target_env, key="transfer.target_env")
-        if cfg.transfer.method == "share_weights" and cfg.collect.name != "dqn":
-            raise ConfigError("transfer.method=share_weights starts from the source DQN's weights: use collect=dqn")
-    pucks = cfg.env.id.startswith("opi/Pucks")
-    if cfg.classifier.name == "drn" and not pucks:
-        raise ConfigError(f"classifier=drn needs the pucks world's image observations; env={cfg.env.name} has none")
-    if cfg.collect.name == "dqn" and not pucks:
-        raise ConfigError(
-            f"collect=dqn is the pucks world's fully convolutional DQN; env={cfg.env.name} is not a pucks env"
-        )
-    if cfg.collect.name == "mixed":
-        env = make_env(cfg.env)
-        has_mask = hasattr(env.unwrapped, "successful_action_mask")
-        env.close()
-        if not has_mask:
-            raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")
 
 
 def _pictures(
@@ -118,6 +87,8 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
     collected = collect_stage(cfg, cache, allowed="collect" in stages)
     cache_tags["opi.cache.collect"] = collected.key
     summary.update(collected.metrics)
+    if stages & {"partition", "plan", "transfer"}:
+        check_collected(cfg, collected.metrics)
     if "collect" in stages:
         series = collect_series(collected)
         for name in ("episode_reward", "episode_length"):

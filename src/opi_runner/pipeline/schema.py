@@ -1,17 +1,33 @@
 """Structured configs: the typed schema every composed config is validated against.
 
+The algorithm's own settings dataclasses are the schema of their config groups:
+``collect.dqn`` is :class:`~opi_runner.dqn.config.DQNConfig`, ``classifier.drn`` is
+:class:`~opi_runner.classifiers.drn_config.DRNConfig`, ``thresholds`` is
+:class:`~opi_runner.opi.OPIConfig`; the dataclasses below hold only what the pipeline adds.
+A setting is declared once: its dataclass field (type, default, range check in
+``__post_init__``) and its line in the group's yaml.
+
 Types are checked by OmegaConf while Hydra composes (``thresholds.ta=abc`` fails there, naming
-the key); ranges are checked by :func:`validate`, which runs before any compute and raises
-:class:`ConfigError` naming the key and what is allowed.
+the key); ranges by each dataclass's ``__post_init__`` when :func:`load` builds the typed config,
+before any compute; :func:`load` turns their ValueError into :class:`ConfigError` naming the full
+key (``collect.dqn.gamma``) and what is allowed. Nothing here imports torch.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import re
+import typing
 from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from opi_runner.classifiers.drn_config import DRNConfig
+from opi_runner.dqn.config import DQNConfig
+from opi_runner.opi import OPIConfig
 
 SCALES = ("smoke", "small", "paper")
 STAGES = ("collect", "partition", "plan", "transfer")
@@ -23,6 +39,21 @@ DEVICES = ("auto", "cpu", "cuda")
 
 class ConfigError(ValueError):
     """A config value out of range; the message names the key and what is allowed."""
+
+
+def _one_of(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def _at_least(name: str, value: float, low: float) -> None:
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value!r}")
+
+
+def _within(name: str, value: float, low: float, high: float) -> None:
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}")
 
 
 @dataclass
@@ -38,29 +69,16 @@ class EnvConfig:
     collect_steps: dict[str, int] = field(default_factory=lambda: {"smoke": 300, "small": 3000, "paper": 3000})
     max_blocks: int = 10
 
-
-@dataclass
-class DQNSettings:
-    optimizer: str = "adam"
-    learning_rate: float = 1e-4
-    momentum: float = 0.9
-    buffer_size: int = 10_000
-    batch_size: int = 32
-    gamma: float = 0.9
-    learning_starts: int = 60
-    target_update_interval: int = 100
-    train_freq: int = 1
-    gradient_steps: int = 1
-    exploration_initial_eps: float = 1.0
-    exploration_final_eps: float = 0.1
-    exploration_steps: int = 40_000
-    n_envs: int = 1
-    # Stride of the second conv: 2 is the paper's net (1/8 maps); 1 keeps 1/4 maps for small images.
-    second_stride: int = 2
-    # [[filters, kernel, stride], ...] replacing the paper's layers (and second_stride); null keeps them.
-    conv_layers: Optional[List[List[int]]] = None
-    # Collection only: probability that an exploratory action is a random state-changing one.
-    explore_succeed_prob: float = 0.0
+    def __post_init__(self) -> None:
+        if self.goal_height is not None:
+            _within("goal_height", self.goal_height, 0, int(self.kwargs.get("num_blocks", 3)) - 1)
+        if self.goal_position is not None:
+            _within("goal_position", self.goal_position, 0, int(self.kwargs.get("num_positions", 4)) - 1)
+        if sorted(self.collect_steps) != sorted(SCALES) or min(self.collect_steps.values()) < 1:
+            raise ValueError(
+                f"collect_steps must map each of {', '.join(SCALES)} to >= 1 steps, got {self.collect_steps}"
+            )
+        _at_least("max_blocks", self.max_blocks, 2)
 
 
 @dataclass
@@ -71,44 +89,39 @@ class CollectConfig:
     last_n: int = 20_000
     # `mixed`: probability of a uniformly random state-changing action instead of any action.
     succeed_prob: float = 0.5
-    dqn: DQNSettings = field(default_factory=DQNSettings)
+    # The DQN of collect=dqn and of the transfer stage (whose budget is transfer.steps).
+    dqn: DQNConfig = field(default_factory=DQNConfig)
 
-
-@dataclass
-class DRNSettings:
-    steps: int = 1500
-    batch_size: int = 64
-    learning_rate: float = 0.1
-    weight_decay: float = 1e-4
-    width: int = 32
-    eval_every: int = 100
+    def __post_init__(self) -> None:
+        _one_of("name", self.name, COLLECTORS)
+        _at_least("steps", self.steps, 1)
+        _at_least("last_n", self.last_n, 1)
+        _within("succeed_prob", self.succeed_prob, 0.0, 1.0)
 
 
 @dataclass
 class ClassifierConfig:
     name: str = "decision_tree"
-    # States per predict_all_actions call in State Projection (large for trees: call overhead).
+    # States per predict_all_actions call in State Projection (large for trees: call overhead);
+    # OPI reads it as thresholds.projection_batch_size.
     projection_batch_size: int = 4096
     # DRN: reuse a fit of the same dataset, labels, seed and settings (a threshold grid shares most).
     cache_fits: bool = True
-    drn: DRNSettings = field(default_factory=DRNSettings)
+    drn: DRNConfig = field(default_factory=DRNConfig)
 
-
-@dataclass
-class ThresholdsConfig:
-    # T_a: a split is kept only when both new blocks hold more than `ta` transitions.
-    ta: int = 0
-    # T_c: predictions less confident than `tc` are left out of a state's key.
-    tc: float = 0.0
-    max_blocks: int = 10
-    max_iterations: int = 50
-    ta_counts: str = "all"
+    def __post_init__(self) -> None:
+        _one_of("name", self.name, CLASSIFIERS)
+        _at_least("projection_batch_size", self.projection_batch_size, 1)
 
 
 @dataclass
 class PlanConfig:
     episodes: int = 50
     gamma: float = 0.99
+
+    def __post_init__(self) -> None:
+        _at_least("episodes", self.episodes, 1)
+        _within("gamma", self.gamma, 0.0, 1.0)
 
 
 @dataclass
@@ -130,6 +143,10 @@ class ScaleConfig:
     # Pucks world image = pucks_cells * 28 pixels (SPEC 8: 112 at paper scale).
     pucks_cells: int = 2
 
+    def __post_init__(self) -> None:
+        _one_of("name", self.name, SCALES)
+        _at_least("pucks_cells", self.pucks_cells, 1)
+
 
 @dataclass
 class TrackingConfig:
@@ -138,13 +155,18 @@ class TrackingConfig:
     experiment: str = "opi-runner"
     artifact_root: str = MISSING
 
+    def __post_init__(self) -> None:
+        # uri and artifact_root are checked against the filesystem by checks.preflight.
+        if not self.experiment.strip():
+            raise ValueError("experiment must be a non-empty MLflow experiment name, got ''")
+
 
 @dataclass
 class RunConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
-    thresholds: ThresholdsConfig = field(default_factory=ThresholdsConfig)
+    thresholds: OPIConfig = field(default_factory=OPIConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
@@ -159,68 +181,127 @@ class RunConfig:
     # In a multirun, skip a job whose identical config already FINISHED in the same experiment.
     resume: bool = True
 
+    def __post_init__(self) -> None:
+        if not self.stages:
+            raise ValueError(f"stages must list at least one of {', '.join(STAGES)}, got []")
+        for stage in self.stages:
+            _one_of("stages", stage, STAGES)
+        # numpy seeds are 32-bit unsigned.
+        _within("seed", self.seed, 0, 2**32 - 1)
+        _one_of("device", self.device, DEVICES)
+        _at_least("threads", self.threads, 1)
+
+
+def _writable(node: DictConfig) -> DictConfig:
+    """Clear the read-only flag OmegaConf puts on the nodes of frozen dataclasses (the
+    algorithm's settings are frozen; Hydra must still merge yaml and overrides into them)."""
+    OmegaConf.set_readonly(node, None)
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig):
+            _writable(child)
+    return node
+
 
 def register_configs() -> None:
     """Register the schema so ``conf/config.yaml`` can extend it."""
     store = ConfigStore.instance()
-    store.store(name="run_schema", node=RunConfig)
+    store.store(name="run_schema", node=_writable(OmegaConf.structured(RunConfig)))
 
 
-def _one_of(key: str, value: Any, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ConfigError(f"{key}={value!r} is not allowed; choose one of {', '.join(allowed)}")
+def _schema_type(node: DictConfig) -> type | None:
+    kind = OmegaConf.get_type(node)
+    return kind if isinstance(kind, type) and dataclasses.is_dataclass(kind) else None
 
 
-def _at_least(key: str, value: float, low: float) -> None:
-    if value < low:
-        raise ConfigError(f"{key}={value} is out of range; it must be >= {low}")
+def _fields(schema: type) -> dict[str, Any]:
+    """Field name -> its dataclass type (Optional unwrapped), or None for a plain value."""
+    out: dict[str, Any] = {}
+    for name, hint in typing.get_type_hints(schema).items():
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        kind = args[0] if typing.get_origin(hint) is typing.Union and len(args) == 1 else hint
+        out[name] = kind if dataclasses.is_dataclass(kind) else None
+    return out
 
 
-def _within(key: str, value: float, low: float, high: float) -> None:
-    if not low <= value <= high:
-        raise ConfigError(f"{key}={value} is out of range; it must be in [{low}, {high}]")
+def setting_keys(schema: type = RunConfig, prefix: str = "") -> list[str]:
+    """Every full key of the schema (``collect.dqn.gamma``, ...)."""
+    keys = []
+    for name, kind in _fields(schema).items():
+        keys += setting_keys(kind, f"{prefix}{name}.") if kind is not None else [f"{prefix}{name}"]
+    return keys
 
 
-def validate(cfg: RunConfig) -> None:
-    """Check every range the schema's types cannot express. Raises ConfigError naming the key."""
-    t = cfg.thresholds
-    _within("thresholds.tc", t.tc, 0.0, 1.0)
-    _at_least("thresholds.ta", t.ta, 0)
-    _at_least("thresholds.max_blocks", t.max_blocks, 2)
-    _at_least("thresholds.max_iterations", t.max_iterations, 1)
-    _one_of("thresholds.ta_counts", t.ta_counts, ("all", "confident"))
-    _one_of("scale.name", cfg.scale.name, SCALES)
-    _at_least("scale.pucks_cells", cfg.scale.pucks_cells, 1)
-    for stage in cfg.stages:
-        _one_of("stages[]", stage, STAGES)
-    _one_of("collect.name", cfg.collect.name, COLLECTORS)
-    _at_least("collect.steps", cfg.collect.steps, 1)
-    _at_least("collect.last_n", cfg.collect.last_n, 1)
-    _within("collect.succeed_prob", cfg.collect.succeed_prob, 0.0, 1.0)
-    d = cfg.collect.dqn
-    _one_of("collect.dqn.optimizer", d.optimizer, ("adam", "momentum"))
-    _at_least("collect.dqn.n_envs", d.n_envs, 1)
-    _one_of("collect.dqn.second_stride", str(d.second_stride), ("1", "2"))
-    if d.conv_layers is not None:
-        from opi_runner.dqn.policy import validate_conv_layers
+def unknown_key_error(key: str) -> ConfigError:
+    """The error for a key outside the schema: the valid keys of its group, and the full keys
+    that end like it (``tc`` -> ``thresholds.tc``)."""
+    schema, group = RunConfig, []
+    for part in key.split("."):
+        kind = _fields(schema).get(part, False)
+        if kind is False or kind is None:
+            break
+        schema = kind
+        group.append(part)
+    where = f"{'.'.join(group)} has" if group else "the top-level settings are"
+    message = f"{key} is not a setting; {where}: {', '.join(_fields(schema))}"
+    last = key.rsplit(".", 1)[-1]
+    similar = [k for k in setting_keys() if k.rsplit(".", 1)[-1] == last and k != key]
+    if similar:
+        message += f" (did you mean {' or '.join(similar)}?)"
+    return ConfigError(message)
 
-        try:
-            validate_conv_layers(d.conv_layers)
-        except ValueError as error:
-            raise ConfigError(f"collect.dqn.{error}") from None
-    _within("collect.dqn.gamma", d.gamma, 0.0, 1.0)
-    _within("collect.dqn.explore_succeed_prob", d.explore_succeed_prob, 0.0, 1.0)
-    _one_of("classifier.name", cfg.classifier.name, CLASSIFIERS)
-    _at_least("classifier.drn.steps", cfg.classifier.drn.steps, 1)
-    _at_least("classifier.projection_batch_size", cfg.classifier.projection_batch_size, 1)
-    _at_least("plan.episodes", cfg.plan.episodes, 1)
-    _within("plan.gamma", cfg.plan.gamma, 0.0, 1.0)
-    _one_of("transfer.method", cfg.transfer.method, TRANSFER_METHODS)
-    _one_of("device", cfg.device, DEVICES)
-    _at_least("threads", cfg.threads, 1)
-    if cfg.env.goal_height is not None:
-        num_blocks = int(cfg.env.kwargs.get("num_blocks", 3))
-        _within("env.goal_height", cfg.env.goal_height, 0, num_blocks - 1)
-    if cfg.env.goal_position is not None:
-        num_positions = int(cfg.env.kwargs.get("num_positions", 4))
-        _within("env.goal_position", cfg.env.goal_position, 0, num_positions - 1)
+
+def check_known_keys(cfg: DictConfig, schema: type = RunConfig, prefix: str = "") -> None:
+    """Every key must be a field of its node's dataclass (``+foo=1`` adds one Hydra lets in).
+
+    :raises ConfigError: naming the key and listing the valid keys of its group.
+    """
+    fields = _fields(schema)
+    for key in cfg:
+        if key == "hydra" and not prefix:
+            continue
+        if key not in fields:
+            raise unknown_key_error(f"{prefix}{key}")
+        child = cfg._get_node(key)
+        if fields[key] is not None and isinstance(child, DictConfig) and not child._is_none():
+            check_known_keys(child, fields[key], f"{prefix}{key}.")
+
+
+_REQUIREMENT = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?P<rest>.*?)(, got .*)?$", re.S)
+
+
+def _setting_error(node: DictConfig, error: ValueError, prefix: str = "") -> ConfigError:
+    """The ConfigError for the deepest dataclass under ``node`` whose ``__post_init__`` fails
+    (their messages start with the field's name: ``gamma must be in [0, 1], got 1.5``)."""
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig) and not child._is_none() and _schema_type(child) is not None:
+            try:
+                OmegaConf.to_object(child)
+            except ValueError as inner:
+                return _setting_error(child, inner, f"{prefix}{key}.")
+    match = _REQUIREMENT.match(str(error))
+    names = {f.name for f in dataclasses.fields(_schema_type(node) or RunConfig)}
+    if match is None or match["name"] not in names:
+        return ConfigError(f"{prefix.rstrip('.') or 'config'}: {error}")
+    name, rest = match["name"], match["rest"].lstrip(":").strip()
+    value = OmegaConf.to_container(node, resolve=True)[name]
+    rest = f"is not allowed; it {rest}" if rest.startswith("must") else f"is not allowed: {rest}"
+    return ConfigError(f"{prefix}{name}={value!r} {rest}")
+
+
+def load(cfg: DictConfig) -> RunConfig:
+    """The typed config: keys checked against the schema, every range by its dataclass.
+
+    :raises ConfigError: naming the full key and what is allowed.
+    """
+    check_known_keys(cfg)
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except ValueError as error:
+        raise _setting_error(cfg, error) from None
+    except OmegaConfBaseException as error:
+        key = getattr(error, "full_key", None) or "config"
+        raise ConfigError(f"{key}: {getattr(error, 'msg', error)}") from None
+    assert isinstance(obj, RunConfig)
+    return obj

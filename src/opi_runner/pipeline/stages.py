@@ -157,30 +157,8 @@ def _mixed_policy(env: Any, succeed_prob: float):
 
 
 def dqn_config(cfg: RunConfig, total_steps: int):
-    """The library's DQNConfig from ``collect.dqn`` (collection and transfer share it)."""
-    from opi_runner.dqn import DQNConfig
-
-    d = cfg.collect.dqn
-    return DQNConfig(
-        total_steps=total_steps,
-        optimizer=d.optimizer,
-        learning_rate=d.learning_rate,
-        momentum=d.momentum,
-        buffer_size=d.buffer_size,
-        batch_size=d.batch_size,
-        gamma=d.gamma,
-        learning_starts=d.learning_starts,
-        target_update_interval=d.target_update_interval,
-        train_freq=d.train_freq,
-        gradient_steps=d.gradient_steps,
-        exploration_initial_eps=d.exploration_initial_eps,
-        exploration_final_eps=d.exploration_final_eps,
-        exploration_steps=d.exploration_steps,
-        n_envs=d.n_envs,
-        second_stride=d.second_stride,
-        conv_layers=None if d.conv_layers is None else tuple(tuple(layer) for layer in d.conv_layers),
-        explore_succeed_prob=d.explore_succeed_prob,
-    )
+    """``collect.dqn`` (a DQNConfig) with a budget: collection and transfer share it."""
+    return dataclasses.replace(cfg.collect.dqn, total_steps=total_steps)
 
 
 def collect_key(cfg: RunConfig) -> str:
@@ -277,7 +255,7 @@ def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> St
     metrics = {
         "collect/dataset_size": float(len(store)),
         "collect/rewarded_transitions": float(np.sum(store.rewards != np.median(store.rewards))),
-        "collect/goal_transitions": float(np.sum(store.terminated)),
+        "collect/terminal_transitions": float(np.sum(store.terminated)),
         "collect/episodes": float(len(json.loads((path / "series.json").read_text()).get("step", []))),
     }
     return StageResult(key, path, cached, metrics)
@@ -301,14 +279,8 @@ def make_classifier_factory(cfg: RunConfig, env: Any):
         return lambda: classifiers.NearestNeighbourBlockClassifier(num_actions, observation_space=env.observation_space)
     if not isinstance(env.observation_space, gym.spaces.Dict) or "image" not in env.observation_space.spaces:
         raise ConfigError(f"classifier=drn needs an image observation (the pucks world); env={cfg.env.name} has none")
-    d = cfg.classifier.drn
     return lambda: classifiers.DRNBlockClassifier(
-        filters=d.width,
-        steps=d.steps,
-        batch_size=d.batch_size,
-        learning_rate=d.learning_rate,
-        weight_decay=d.weight_decay,
-        eval_every=d.eval_every,
+        cfg.classifier.drn,
         predict_batch_size=cfg.classifier.projection_batch_size,
         device=cfg.device,
         verbose=show_progress(),
@@ -322,19 +294,10 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
 
     def compute(out: Path) -> None:
         from opi_runner.experience import TransitionStore
-        from opi_runner.opi import OPIConfig, online_partition_iteration
+        from opi_runner.opi import online_partition_iteration
 
         store = TransitionStore.load(collected.path / "dataset.npz")
         env = make_env(cfg.env)
-        t = cfg.thresholds
-        opi_cfg = OPIConfig(
-            ta=t.ta,
-            tc=t.tc,
-            max_blocks=t.max_blocks,
-            max_iterations=t.max_iterations,
-            ta_counts=t.ta_counts,
-            projection_batch_size=cfg.classifier.projection_batch_size,
-        )
         make_classifier = make_classifier_factory(cfg, env)
         if cfg.classifier.name == "drn" and cfg.classifier.cache_fits:
             settings = {"classifier": _config_dict(cfg.classifier), "device": cfg.device}
@@ -343,7 +306,9 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
             def make_classifier() -> CachedFitClassifier:
                 return CachedFitClassifier(make_plain(), cache, settings, collected.key)
 
-        result = online_partition_iteration(store, make_classifier, opi_cfg, seed=cfg.seed, progress=show_progress())
+        result = online_partition_iteration(
+            store, make_classifier, cfg.thresholds, seed=cfg.seed, progress=show_progress()
+        )
         if isinstance(result.classifier, CachedFitClassifier):
             result.classifier = result.classifier.inner
         env.close()
