@@ -1,8 +1,13 @@
-"""Every config group option composes at scale=smoke and passes validation."""
+"""The config tree against its schema: every option loads, every yaml key is a setting, every
+algorithm setting is in its group's yaml and range-checked, scales set what they say."""
 
 from __future__ import annotations
 
+import dataclasses
+import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -10,7 +15,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
 import opi_runner.pipeline  # noqa: F401  (schema and resolvers)
-from opi_runner.pipeline.job import load_config
+from opi_runner.classifiers.drn_config import DRNConfig
+from opi_runner.dqn.config import DQNConfig
+from opi_runner.opi import OPIConfig
+from opi_runner.pipeline import schema
+from opi_runner.pipeline.checks import load_config, preflight
 from opi_runner.pipeline.schema import ConfigError, RunConfig
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
@@ -27,21 +36,145 @@ def compose_run(*overrides: str) -> RunConfig:
     return load_config(cfg)
 
 
+def source_env(transfer: str) -> list[str]:
+    return [f"env={OmegaConf.load(CONF / 'transfer' / f'{transfer}.yaml').source}"] if transfer != "none" else []
+
+
 CASES = [(g, o) for g in GROUPS for o in options(g)]
 
 
 @pytest.mark.parametrize(("group", "option"), CASES, ids=[f"{g}={o}" for g, o in CASES])
-def test_every_option_composes_at_smoke(group: str, option: str) -> None:
-    extra = []
-    if group == "transfer" and option != "none":
-        source = OmegaConf.load(CONF / "transfer" / f"{option}.yaml").source
-        extra = [f"env={source}"]
-    cfg = compose_run(f"{group}={option}", "scale=smoke", *extra)
-    assert cfg.scale.name == "smoke"
-    if group in ("env", "collect", "classifier", "transfer"):
-        assert getattr(cfg, group).name == option
-    # Budgets resolve from the env's per-scale table.
+def test_every_option_loads_and_passes_preflight(group: str, option: str, tmp_path: Path) -> None:
+    extra = source_env(option) if group == "transfer" else []
+    cfg = compose_run(f"{group}={option}", "scale=smoke", f"cache_dir={tmp_path}", *extra)
+    # The algorithm's own dataclasses come out of the config, ready for the library.
+    assert isinstance(cfg.collect.dqn, DQNConfig) and isinstance(cfg.classifier.drn, DRNConfig)
+    assert isinstance(cfg.thresholds, OPIConfig)
     assert cfg.collect.steps == cfg.env.collect_steps["smoke"]
+    if group == "transfer" and option != "none":
+        assert cfg.transfer.target_env is not None and cfg.transfer.target_env.name == cfg.transfer.target
+    cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, enabled=False))
+    if group not in ("classifier", "collect") or option in ("decision_tree", "knn", "random"):
+        preflight(cfg)  # envs build; the DRN and the DQN need a pucks env (test_bad_input.py)
+
+
+def _paths(tree: Any, prefix: str) -> list[str]:
+    if not isinstance(tree, dict) or not tree:
+        return [prefix]
+    return [p for key, value in tree.items() for p in _paths(value, f"{prefix}.{key}" if prefix else str(key))]
+
+
+def _yaml_keys(group: str, option: str) -> list[str]:
+    """Full keys an option file sets (``# @package _global_`` files set them from the root)."""
+    path = CONF / group / f"{option}.yaml"
+    tree = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
+    tree.pop("defaults", None)
+    prefix = "" if path.read_text().startswith("# @package _global_") else group
+    return _paths(tree, prefix)
+
+
+def test_every_yaml_key_is_a_setting() -> None:
+    keys = set(schema.setting_keys())
+    free = ("env.kwargs.", "env.collect_steps.", "transfer.target_env.kwargs.", "hydra.")
+    for group in GROUPS:
+        for option in options(group):
+            for key in _yaml_keys(group, option):
+                assert key in keys or key.startswith(free), f"conf/{group}/{option}.yaml: {key}"
+
+
+@pytest.mark.parametrize(
+    ("config", "files"),
+    [
+        (DQNConfig, ["collect/dqn"]),
+        (DRNConfig, ["classifier/drn"]),
+        (OPIConfig, ["thresholds/default", "thresholds/pucks"]),
+    ],
+    ids=["DQNConfig", "DRNConfig", "OPIConfig"],
+)
+def test_every_algorithm_setting_is_in_its_yaml(config: type, files: list[str]) -> None:
+    """A setting is one dataclass field plus one yaml line: the yaml line must not be forgotten."""
+    for file in files:
+        group, option = file.split("/")
+        prefix = {"collect": "collect.dqn.", "classifier": "classifier.drn.", "thresholds": "thresholds."}[group]
+        written = {key[len(prefix) :] for key in _yaml_keys(group, option) if key.startswith(prefix)}
+        assert {f.name for f in dataclasses.fields(config)} <= written, file
+
+
+NUMERIC = [
+    key
+    for key in schema.setting_keys()
+    if not key.startswith("transfer.")  # the transfer settings check themselves in their own change
+    and isinstance(OmegaConf.select(OmegaConf.structured(RunConfig), key), (int, float))
+    and not isinstance(OmegaConf.select(OmegaConf.structured(RunConfig), key), bool)
+]
+
+
+@pytest.mark.parametrize("key", NUMERIC)
+def test_every_numeric_setting_refuses_minus_one_naming_its_key(key: str) -> None:
+    """Every numeric setting has a range check, and its error names the full key."""
+    with pytest.raises(ConfigError, match=rf"^{key.replace('.', '[.]')}=-1"):
+        compose_run(f"{key}=-1")
+
+
+def test_the_numeric_settings_are_all_found() -> None:
+    assert {"collect.dqn.gamma", "classifier.drn.filters", "thresholds.ta", "plan.gamma", "seed"} <= set(NUMERIC)
+    assert {
+        f"collect.dqn.{f.name}" for f in dataclasses.fields(DQNConfig) if f.name not in ("conv_layers", "optimizer")
+    } <= set(NUMERIC)
+
+
+@pytest.mark.parametrize("classifier", options("classifier"))
+@pytest.mark.parametrize("thresholds", options("thresholds"))
+def test_projection_batch_is_the_classifiers(classifier: str, thresholds: str) -> None:
+    cfg = compose_run(f"classifier={classifier}", f"thresholds={thresholds}")
+    assert cfg.thresholds.projection_batch_size == cfg.classifier.projection_batch_size
+
+
+@pytest.mark.parametrize("scale", options("scale"))
+def test_scales_set_what_their_yaml_says(scale: str) -> None:
+    """Each value a scale file sets is the composed value (no group or _self_ overrides it),
+    on the job that uses it (collect=dqn, classifier=drn, a pucks env)."""
+    cfg = compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", f"scale={scale}")
+    raw = OmegaConf.to_container(OmegaConf.load(CONF / "scale" / f"{scale}.yaml"), resolve=False)
+    as_dict = OmegaConf.to_container(OmegaConf.structured(cfg))
+    for key in _paths(raw, ""):
+        expected = OmegaConf.select(OmegaConf.create(raw), key)
+        actual = OmegaConf.select(OmegaConf.create(as_dict), key)
+        if key == "collect.dqn.conv_layers" and expected is not None:
+            expected = [list(layer) for layer in expected]
+            actual = [list(layer) for layer in actual]
+        assert actual == expected, key
+    # and they differ where the scales are meant to differ
+    assert cfg.env.kwargs["num_cells"] == cfg.scale.pucks_cells
+    assert cfg.collect.dqn.total_steps == cfg.collect.steps == cfg.env.collect_steps[scale]
+
+
+def test_scales_differ_in_budget() -> None:
+    smoke, small, paper = (
+        compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", f"scale={s}")
+        for s in ("smoke", "small", "paper")
+    )
+    assert smoke.collect.steps < small.collect.steps < paper.collect.steps == 800_000
+    assert smoke.classifier.drn.steps < small.classifier.drn.steps < paper.classifier.drn.steps == 1500
+    assert paper.collect.dqn.second_stride == 2 and paper.collect.dqn.conv_layers is None
+    assert smoke.transfer.steps < small.transfer.steps < paper.transfer.steps
+
+
+def test_validating_a_blocks_world_job_imports_no_torch(tmp_path: Path) -> None:
+    code = (
+        "import sys; from opi_runner.pipeline import cli, checks; "
+        f"(cfg,) = cli.check_overrides(['cache_dir={tmp_path}/c', 'tracking.uri=sqlite:///{tmp_path}/m.db']); "
+        "checks.preflight(cfg); assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    root = CONF.parent
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(root / "src"), "OPI_PROJECT_ROOT": str(root)},
+    )
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_transfer_pair_composes_target_env() -> None:
@@ -51,33 +184,6 @@ def test_transfer_pair_composes_target_env() -> None:
     # Paper scale: 112x112 images for source and target alike.
     assert cfg.env.kwargs["num_cells"] * cfg.env.kwargs["cell_size"] == 112
     assert cfg.transfer.target_env.kwargs["num_cells"] == 4
-
-
-def test_scales_set_budgets() -> None:
-    smoke = compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", "scale=smoke")
-    paper = compose_run("env=pucks_stack3", "collect=dqn", "classifier=drn", "scale=paper")
-    assert smoke.collect.steps < paper.collect.steps == 800_000
-    assert paper.classifier.drn.steps == 1500 and paper.collect.dqn.exploration_steps == 40_000
-    assert paper.collect.dqn.second_stride == 2 and smoke.collect.dqn.second_stride == 1
-
-
-@pytest.mark.parametrize(
-    ("override", "key"),
-    [
-        ("thresholds.tc=1.5", "thresholds.tc"),
-        ("thresholds.ta=-1", "thresholds.ta"),
-        ("thresholds.max_blocks=1", "thresholds.max_blocks"),
-        ("env.goal_height=5", "env.goal_height"),
-        ("env.goal_position=4", "env.goal_position"),
-        ("plan.episodes=0", "plan.episodes"),
-        ("device=tpu", "device"),
-        ("collect.dqn.conv_layers=[[16,8,4],[3,1,1]]", "collect.dqn.conv_layers"),
-        ("collect.dqn.conv_layers=[[16,8,0],[2,1,1]]", "collect.dqn.conv_layers"),
-    ],
-)
-def test_out_of_range_values_name_their_key(override: str, key: str) -> None:
-    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        compose_run(override)
 
 
 def test_blocks_world_task_reaches_env_kwargs() -> None:

@@ -48,9 +48,8 @@ def test_repeated_command_recomputes_nothing(runner) -> None:
     assert a.data.metrics["plan/mean_episode_reward"] == b.data.metrics["plan/mean_episode_reward"]
 
 
-def test_stage_subset_needs_cached_inputs(runner) -> None:
-    proc = runner("scale=smoke", "stages=[partition]", check=False)
-    assert proc.returncode == 2 and "add collect to stages" in proc.stderr
+def test_stage_subset_reads_cached_inputs(runner) -> None:
+    # Without the cached dataset `stages=[partition]` is refused: tests/pipeline/test_bad_input.py.
     runner("scale=smoke", "stages=[collect]")
     runner("scale=smoke", "stages=[partition]")
     runs = runner.runs()

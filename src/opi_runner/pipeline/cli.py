@@ -37,9 +37,6 @@ def joined_sweep_hint(argv: Sequence[str]) -> str | None:
     return None
 
 
-_PREFIX = {"ADD": "+", "FORCE_ADD": "++", "DEL": "~", "CHANGE": ""}
-
-
 def _first_line(text: str) -> str:
     return str(text).strip().splitlines()[0] if str(text).strip() else ""
 
@@ -112,8 +109,7 @@ def _job_overrides(overrides: Sequence[str], multirun: bool) -> list[list[str]]:
                 swept = list(override.sweep_string_iterator())
             except Exception:  # noqa: BLE001 - glob() needs Hydra's config loader: the job checks it
                 swept = []
-            key = _PREFIX[override.type.name] + override.get_key_element()
-            values.append([f"{key}={v}" for v in swept])
+            values.append([f"{override.get_key_element()}={v}" for v in swept])
         else:
             values.append([override.input_line])
     swept = [v for v in values if v]
@@ -124,18 +120,18 @@ def _job_overrides(overrides: Sequence[str], multirun: bool) -> list[list[str]]:
     return jobs
 
 
-def check_overrides(argv: Sequence[str]) -> None:
+def check_overrides(argv: Sequence[str]) -> list[RunConfig]:
     """Compose and validate the command's job(s) before Hydra starts (no MLflow run, no
     compute); Hydra's own flags (``--help``, ``--cfg``, ``-cn``) are left to Hydra.
 
+    :return: the configs checked (the first is a single run's).
     :raises ConfigError: naming the key and what is allowed.
     """
     flags = [a for a in argv if a.startswith("-")]
     if any(f not in ("-m", "--multirun") for f in flags):
-        return
+        return []
     overrides = [a for a in argv if not a.startswith("-")]
-    for job in _job_overrides(overrides, multirun=bool(flags)):
-        compose_checked(job)
+    return [compose_checked(job) for job in _job_overrides(overrides, multirun=bool(flags))]
 
 
 def check_argv(argv: Sequence[str]) -> None:

@@ -287,6 +287,9 @@ def _setting_error(node: DictConfig, error: ValueError, prefix: str = "") -> Con
     name, rest = match["name"], match["rest"].lstrip(":").strip()
     value = OmegaConf.to_container(node, resolve=True)[name]
     rest = f"is not allowed; it {rest}" if rest.startswith("must") else f"is not allowed: {rest}"
+    got = (match[3] or "")[len(", got ") :]
+    if got and got != repr(value):  # the offending element of a list
+        rest += f" (got {got})"
     return ConfigError(f"{prefix}{name}={value!r} {rest}")
 
 
