@@ -280,6 +280,8 @@ def _setting_error(node: DictConfig, error: ValueError, prefix: str = "") -> Con
                 OmegaConf.to_object(child)
             except ValueError as inner:
                 return _setting_error(child, inner, f"{prefix}{key}.")
+            except OmegaConfBaseException:
+                pass  # not this node's range check: load reports it
     match = _REQUIREMENT.match(str(error))
     names = {f.name for f in dataclasses.fields(_schema_type(node) or RunConfig)}
     if match is None or match["name"] not in names:
