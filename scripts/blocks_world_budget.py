@@ -30,13 +30,11 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import sys
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from tqdm.auto import tqdm
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier, NearestNeighbourBlockClassifier
 from opi_runner.envs.blocks_world import BlocksWorldEnv
@@ -50,6 +48,7 @@ from opi_runner.homomorphism import (
     store_pair_labels,
 )
 from opi_runner.opi import OPIConfig, online_partition_iteration
+from opi_runner.progress import progress_bar
 from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
 
 CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockClassifier}
@@ -176,10 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--ta must be >= 0, got {args.ta}")
 
     jobs = [(p, h, s, seed) for s in args.steps for seed in args.seeds for p, h in TASKS]
-    rows = [
-        run_one(p, h, s, seed, args.classifier, args.ta)
-        for p, h, s, seed in tqdm(jobs, desc="tasks", disable=not sys.stderr.isatty())
-    ]
+    rows = [run_one(p, h, s, seed, args.classifier, args.ta) for p, h, s, seed in progress_bar(jobs, desc="tasks")]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.with_suffix(".csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))

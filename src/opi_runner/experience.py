@@ -9,7 +9,6 @@ columns; observations may be arrays or dicts of arrays (Gymnasium ``Dict`` space
 from __future__ import annotations
 
 import json
-import sys
 import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -18,8 +17,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
+from opi_runner.progress import progress_bar
 from opi_runner.spaces_util import Observations, obs_concat, obs_len, obs_stack, obs_take
 
 FORMAT_VERSION = 1
@@ -311,7 +310,7 @@ def collect_random(
     :param env: an env with a ``Discrete`` action space.
     :param steps: number of transitions to collect (>= 1).
     :param seed: seeds the env's first reset and the action choices.
-    :param progress: show a tqdm bar (only when stdout is a terminal).
+    :param progress: show a tqdm bar (only on a terminal: opi_runner.progress).
     :param policy: ``policy(observation, rng) -> action``; default uniform over actions.
     :raises ValueError: a non-Discrete action space or ``steps < 1``.
     """
@@ -327,7 +326,7 @@ def collect_random(
     any_label = False
     obs, _ = env.reset(seed=seed)
     first = True
-    with tqdm(total=steps, disable=not (progress and sys.stdout.isatty()), desc="collect") as bar:
+    with progress_bar(total=steps, enabled=progress, desc="collect") as bar:
         for _ in range(steps):
             if policy is None:
                 action = start + int(rng.integers(num_actions))

@@ -12,17 +12,16 @@ number of blocks works (no bit masks); ``np.unique`` over key rows gives the sta
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.experience import TransitionStore
+from opi_runner.progress import progress_bar
 from opi_runner.spaces_util import Observations, obs_len, obs_take
 
 TaCounts = Literal["all", "confident"]
@@ -217,7 +216,7 @@ def online_partition_iteration(
     :param make_classifier: returns a fresh, untrained classifier (one per iteration).
     :param config: thresholds and caps.
     :param seed: seeds every classifier fit (same seed, same partition).
-    :param progress: show a tqdm bar over iterations (only when stdout is a terminal).
+    :param progress: show a tqdm bar over iterations (only on a terminal: opi_runner.progress).
     :raises ValueError: an empty dataset; a dataset with no rewarded transition (a single
         reward value and no terminated transition); more distinct rewards than
         ``config.max_blocks``.
@@ -244,7 +243,7 @@ def online_partition_iteration(
     trace: list[dict[str, Any]] = []
     stop_reason = "converged"
     final = False
-    bar = tqdm(total=config.max_iterations, disable=not (progress and sys.stdout.isatty()), desc="OPI")
+    bar = progress_bar(total=config.max_iterations, enabled=progress, desc="OPI")
     iteration = 0
     while True:
         started = time.perf_counter()

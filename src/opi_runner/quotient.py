@@ -11,17 +11,16 @@ depends only on the block, so a state whose key never appeared in the data can s
 from __future__ import annotations
 
 import bisect
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.opi import OPIResult
+from opi_runner.progress import progress_bar
 
 
 class QuotientMDP:
@@ -291,7 +290,7 @@ def evaluate(
     rewards = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=np.int64)
     successes = np.zeros(episodes, dtype=bool)
-    for episode in tqdm(range(episodes), disable=not (progress and sys.stdout.isatty()), desc="evaluate"):
+    for episode in progress_bar(range(episodes), enabled=progress, desc="evaluate"):
         options = None if start_states is None else {start_key: start_states[episode % len(start_states)]}
         obs, _ = env.reset(seed=seed if episode == 0 else None, options=options)
         total, steps = 0.0, 0

@@ -12,7 +12,6 @@ import json
 import logging
 import pickle
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,14 +21,10 @@ import numpy as np
 
 from opi_runner.pipeline.cache import CachedFitClassifier, StageCache, stage_key
 from opi_runner.pipeline.schema import ConfigError, EnvConfig, RunConfig
+from opi_runner.progress import interactive as show_progress
 from opi_runner.spaces_util import obs_stack
 
 log = logging.getLogger(__name__)
-
-
-def show_progress() -> bool:
-    """Progress bars only on a terminal (quiet in CI logs and sweeps' log files)."""
-    return sys.stdout.isatty()
 
 
 # ----------------------------------------------------------------------------- environments
