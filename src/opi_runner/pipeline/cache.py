@@ -4,7 +4,10 @@ repeated command recomputes nothing.
 
 Writes are atomic (compute into a private temporary directory, then rename), so parallel
 jobs that need the same output never read a half-written one, and a failing job leaves
-nothing behind.
+nothing behind. Each entry carries a manifest (``MANIFEST.json``: size and sha256 of every
+file, written last, inside the renamed directory); an entry whose files do not match it (an
+edited ``metrics.json``, a truncated ``partition.pkl``, a missing or extra file, no manifest)
+is never used: it is recomputed with a warning naming the file.
 """
 
 from __future__ import annotations
@@ -14,7 +17,10 @@ import json
 import logging
 import os
 import pickle
+import re
 import shutil
+import socket
+import time
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,7 +31,11 @@ import numpy as np
 from opi_runner import __version__
 
 log = logging.getLogger(__name__)
-_DONE = "DONE"
+MANIFEST = "MANIFEST.json"
+_MANIFEST_FORMAT = 1
+_TMP = ".tmp-"
+# .tmp-<what>.<pid>@<host>.<token>; older versions wrote .tmp-<key>-<token> (writer unknown).
+_TMP_NAME = re.compile(r"^\.tmp-(?P<what>.+)\.(?P<pid>\d+)@(?P<host>[A-Za-z0-9_-]+)\.(?P<token>[0-9a-f]{8})$")
 
 
 def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str] | None = None) -> str:
@@ -35,32 +45,134 @@ def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str] |
     return f"{stage}-{digest[:16]}"
 
 
+def _host() -> str:
+    """This host's name as it appears in temporary directory names."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname().split(".")[0])[:64] or "host"
+
+
+def _files(directory: Path) -> list[Path]:
+    """Every regular file under ``directory`` but the manifest, sorted (links count as files)."""
+    return sorted(p for p in directory.rglob("*") if not p.is_dir() and p.relative_to(directory).as_posix() != MANIFEST)
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def write_manifest(directory: Path, key: str) -> None:
+    """Record the size and sha256 of every file of an entry (call it last, before publishing)."""
+    files = {
+        p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+        for p in _files(directory)
+    }
+    manifest = {"format": _MANIFEST_FORMAT, "key": key, "version": __version__, "files": files}
+    (directory / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
+
+
+def entry_damage(directory: Path, key: str) -> str | None:
+    """Why the entry in ``directory`` must not be used (naming the file), or None if it is intact."""
+    manifest_path = directory / MANIFEST
+    if not manifest_path.is_file():
+        return f"{manifest_path} is missing (an entry of an older version, or an interrupted copy)"
+    try:
+        manifest = json.loads(manifest_path.read_text())
+        files = manifest["files"]
+        if manifest["format"] != _MANIFEST_FORMAT or manifest["key"] != key or not isinstance(files, dict):
+            return f"{manifest_path} is not the manifest of {key}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{manifest_path} is unreadable"
+    present = {p.relative_to(directory).as_posix() for p in _files(directory)}
+    extra = sorted(present - set(files))
+    if extra:
+        return f"{directory / extra[0]} is not in the manifest"
+    for name, expected in sorted(files.items()):
+        path = directory / name
+        if name not in present:
+            return f"{path} is missing"
+        size = path.stat().st_size
+        if size != expected.get("bytes"):
+            return f"{path} has {size} bytes, the manifest says {expected.get('bytes')}"
+        if _sha256(path) != expected.get("sha256"):
+            return f"{path} does not match its sha256 in the manifest (edited or corrupted)"
+    return None
+
+
+def _remove(path: Path) -> None:
+    """Remove a directory tree or a file, as far as possible."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int, since: float) -> bool:
+    """Whether process ``pid`` of this host runs and started no later than ``since`` (epoch s).
+
+    A pid reused by a process started after the temporary directory was made is not its writer.
+    """
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process: it exists
+    try:  # Linux: field 22 of /proc/<pid>/stat is the start time in clock ticks after boot
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        boot = next(
+            float(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime")
+        )
+        started = boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")
+        return started <= since + 2.0  # btime and ticks are whole seconds / coarse
+    except (OSError, ValueError, IndexError, StopIteration):
+        return True  # no /proc: trust the pid
+
+
 class StageCache:
-    """Directories of finished stage outputs under ``root``."""
+    """Directories of finished stage outputs under ``root``, each verified against its manifest."""
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root)
+        self._warned: set[tuple[str, str]] = set()
 
     def path(self, key: str) -> Path:
         return self.root / key
 
+    def damage(self, key: str) -> str | None:
+        """Why the entry of ``key`` exists but must not be used, or None (intact or absent)."""
+        final = self.path(key)
+        if not final.exists():
+            return None
+        try:  # hashing is ~1 GB/s: a few seconds for the largest (pucks) datasets
+            problem = entry_damage(final, key) if final.is_dir() else f"{final} is not a directory"
+        except OSError as exc:  # a file vanished or cannot be read
+            problem = f"{exc.filename or final} cannot be read: {exc.strerror or exc}"
+        if problem is not None and (key, problem) not in self._warned:
+            self._warned.add((key, problem))
+            log.warning("stage cache entry %s is damaged and will not be used: %s", key, problem)
+        return problem
+
     def has(self, key: str) -> bool:
-        return (self.path(key) / _DONE).exists()
+        """Whether an intact entry of ``key`` exists (a damaged one logs a warning and counts as absent)."""
+        return self.path(key).exists() and self.damage(key) is None
 
     def get_or_compute(self, key: str, compute: Callable[[Path], None]) -> tuple[Path, bool]:
-        """Return (directory, True) for a cached key, else run ``compute(tmpdir)`` and publish it."""
+        """Return (directory, True) for an intact cached key, else run ``compute(tmpdir)`` and
+        publish its output (replacing a damaged entry)."""
         final = self.path(key)
         if self.has(key):
             log.info("cache hit %s", key)
             return final, True
-        tmp = self.root / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        if final.exists():
+            log.warning("recomputing stage cache entry %s", key)
+        tmp = self._temp_dir(key)
         tmp.mkdir(parents=True)
         try:
             compute(tmp)
-            (tmp / _DONE).write_text("")
+            write_manifest(tmp, key)
             try:
                 if final.exists() and not self.has(key):
-                    shutil.rmtree(final)  # a leftover without its marker
+                    self._discard(final, key)
                 os.rename(tmp, final)
             except OSError:
                 if not self.has(key):
@@ -70,6 +182,47 @@ class StageCache:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
         return final, False
+
+    def remove_stale_temp_dirs(self, max_age_minutes: float = 24 * 60) -> list[Path]:
+        """Remove the ``.tmp-*`` directories of writers that died (a killed job); return them.
+
+        A directory written on this host is stale when its writer process is gone; one written
+        on another host, or by an older version (writer unknown), when nothing in it changed
+        for ``max_age_minutes``. A live writer's directory is never touched. Safe to call while
+        other jobs write to the cache.
+
+        :param max_age_minutes: age after which a directory of an unknown or remote writer is stale (> 0).
+        """
+        if not max_age_minutes > 0:
+            raise ValueError(f"max_age_minutes must be > 0, got {max_age_minutes!r}")
+        if not self.root.is_dir():
+            return []
+        host, now, removed = _host(), time.time(), []
+        for tmp in sorted(self.root.glob(f"{_TMP}*")):
+            try:  # the last change; its writer was alive then
+                changed = max([tmp.lstat().st_mtime, *(p.lstat().st_mtime for p in tmp.rglob("*"))])
+            except OSError:
+                continue  # its writer just renamed or removed it
+            match = _TMP_NAME.match(tmp.name)
+            if match and match["host"] == host:
+                stale = not _process_alive(int(match["pid"]), since=changed)
+            else:
+                stale = now - changed > 60 * max_age_minutes
+            if stale:
+                _remove(tmp)
+                if not tmp.exists():
+                    log.info("removed stale temporary cache directory %s", tmp)
+                    removed.append(tmp)
+        return removed
+
+    def _temp_dir(self, what: str) -> Path:
+        return self.root / f"{_TMP}{what}.{os.getpid()}@{_host()}.{uuid.uuid4().hex[:8]}"
+
+    def _discard(self, final: Path, key: str) -> None:
+        """Move a damaged entry out of the way in one rename (readers never see it half deleted)."""
+        aside = self._temp_dir(f"damaged-{key}")
+        os.rename(final, aside)
+        _remove(aside)
 
 
 class CachedFitClassifier:
