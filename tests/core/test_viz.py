@@ -10,7 +10,17 @@ import pytest
 from matplotlib.figure import Figure
 
 from opi_runner.quotient import QuotientMDP
-from opi_runner.viz import block_colours, plot_learning_curve, plot_pucks_partition, plot_quotient_graph
+from opi_runner.viz import (
+    GRAPH_MAX_STATES,
+    KIND_COLOURS,
+    START_RING,
+    QuotientTable,
+    block_colours,
+    plot_learning_curve,
+    plot_pucks_partition,
+    plot_quotient_graph,
+    plot_quotient_table,
+)
 
 SIZE = 28
 
@@ -86,12 +96,94 @@ def test_quotient_graph_of_a_single_state() -> None:
     assert "b0 r=0" in "\n".join(texts(figure))
 
 
+def chain_quotient() -> QuotientMDP:
+    """s4 -> s3 -> s1 -> goal s2 (b2 pays 10); s3 -> s1 twice (b1, b5); s4 and s0 loop; s0 never
+    reaches the goal. Episodes start in s4 and s0."""
+    keys = np.zeros((5, 6), bool)
+    for state, blocks in {0: [3], 1: [2], 3: [1, 5], 4: [0, 4]}.items():
+        keys[state, blocks] = True
+    block_next = np.array([3, 1, 2, 0, 4, 1])
+    rewards = np.array([-1, -1, 10, -1, -1, -1], float)
+    return QuotientMDP(keys, block_next, rewards, 2, np.array([4, 0]))
+
+
+def line_quotient(num_states: int) -> QuotientMDP:
+    """s0 -> s1 -> ... -> goal s(m-1), one block each."""
+    keys = np.zeros((num_states, num_states - 1), bool)
+    keys[np.arange(num_states - 1), np.arange(num_states - 1)] = True
+    rewards = np.r_[np.zeros(num_states - 2), 1.0]
+    return QuotientMDP(keys, np.arange(1, num_states), rewards, num_states - 1, np.array([0]))
+
+
+def test_quotient_table_orders_states_by_distance_to_the_goal() -> None:
+    table = QuotientTable.of(chain_quotient())
+    assert table.order.tolist() == [2, 1, 3, 4, 0]  # goal, then 1, 2, 3 actions away, then unreachable
+    assert table.steps.tolist() == [0, 1, 2, 3, -1]
+    assert table.kind.tolist() == ["goal", "state", "state", "start", "start"]
+    expected = np.zeros((5, 5), int)
+    expected[1, 0] = 1  # s1 -> goal
+    expected[2, 1] = 2  # s3 -> s1 by b1 and b5
+    expected[3, 2] = expected[3, 3] = 1  # s4 -> s3, s4 -> s4
+    expected[4, 4] = 1  # s0 -> s0
+    np.testing.assert_array_equal(table.counts, expected)
+    assert table.reward[1, 0] == 10 and table.reward[2, 1] == -1 and np.isnan(table.reward[0, 1])
+    assert table.reward_values.tolist() == [-1, 10]
+
+
+def test_large_quotients_get_the_adjacency_table_small_ones_the_graph() -> None:
+    def is_table(figure: Figure) -> bool:
+        return any(ax.images for ax in figure.axes)
+
+    assert not is_table(plot_quotient_graph(line_quotient(GRAPH_MAX_STATES)))
+    assert is_table(plot_quotient_graph(line_quotient(GRAPH_MAX_STATES + 1)))
+    assert is_table(plot_quotient_graph(chain_quotient(), max_graph_states=4))
+    assert not is_table(plot_quotient_graph(chain_quotient(), max_graph_states=5))
+    with pytest.raises(ValueError, match="max_graph_states"):
+        plot_quotient_graph(chain_quotient(), max_graph_states=0)
+
+
+def test_graph_colours_the_goal_rings_start_states_and_lays_out_by_distance() -> None:
+    figure = plot_quotient_graph(chain_quotient())
+    ax = figure.axes[0]
+    nodes = ax.collections[0]
+    faces, rings, widths = nodes.get_facecolors(), nodes.get_edgecolors(), nodes.get_linewidths()
+    np.testing.assert_allclose(faces[2], matplotlib.colors.to_rgba(KIND_COLOURS["goal"]))
+    np.testing.assert_allclose(faces[0], matplotlib.colors.to_rgba("lightgrey"))  # no way to the goal
+    assert len({tuple(faces[s]) for s in (1, 3, 4)}) == 3  # a colour per distance
+    for s in range(5):
+        ring = START_RING if s in (0, 4) else "black"
+        np.testing.assert_allclose(rings[s], matplotlib.colors.to_rgba(ring))
+    assert widths[4] > widths[1]
+    x = nodes.get_offsets()[:, 0]
+    assert x[0] < x[4] < x[3] < x[1] < x[2]  # columns: unreachable, 3, 2, 1 actions away, goal
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "reward 10" in legend and "reward -1" in legend and "no way to the goal" in legend
+
+
+def test_adjacency_table_shows_kinds_distances_and_rewards(tmp_path: Path) -> None:
+    path = tmp_path / "table.png"
+    figure = plot_quotient_table(chain_quotient(), path)
+    assert path.is_file() and matplotlib.image.imread(path).shape[0] > 100
+    kind_ax, steps_ax, matrix_ax = figure.axes[:3]
+    assert [t.get_text() for t in kind_ax.get_yticklabels()] == ["s2", "s1", "s3", "s4", "s0"]
+    assert [t.get_text() for t in matrix_ax.get_xticklabels()] == ["s2", "s1", "s3", "s4", "s0"]
+    kind = kind_ax.images[0]
+    rgba = kind.to_rgba(kind.get_array())[:, 0]
+    for row, name in enumerate(["goal", "state", "state", "start", "start"]):
+        np.testing.assert_allclose(rgba[row], matplotlib.colors.to_rgba(KIND_COLOURS[name]))
+    assert [t.get_text() for t in steps_ax.texts] == ["0", "1", "2", "3", "-"]
+    cells = np.asarray(matrix_ax.images[0].get_array())
+    np.testing.assert_array_equal(cells >= 0, QuotientTable.of(chain_quotient()).counts > 0)
+    assert cells[1, 0] > cells[2, 1]  # the rewarded action has the other (highest-reward) colour
+    assert [(t.get_position(), t.get_text()) for t in matrix_ax.texts] == [((1, 2), "2")]  # b1 and b5
+
+
 def test_learning_curve(tmp_path: Path) -> None:
     rewards = np.array([0.0, 10.0] * 30)
     steps = np.cumsum(np.full(60, 5))
     path = tmp_path / "curve.png"
-    figure = plot_learning_curve(steps, rewards, path, window=10, max_reward=10)
-    assert path.is_file()
+    figure = plot_learning_curve(steps, rewards, path, window=10, max_reward=10, title="random policy")
+    assert path.is_file() and figure.axes[0].get_title() == "random policy"
     mean_line = figure.axes[0].lines[1]
     assert len(mean_line.get_xdata()) == 51
     np.testing.assert_allclose(mean_line.get_ydata(), 5.0)

@@ -74,7 +74,10 @@ def _pictures(
     series = collect_series(collected)
     if series.get("step"):
         path = out_dir / "collect_learning_curve.png"
-        viz.plot_learning_curve(series["step"], series["episode_reward"], path)
+        title = "DQN learning curve (collect=dqn)"
+        if cfg.collect.name != "dqn":  # random and mixed collection follow a fixed policy: nothing learns
+            title = f"collect={cfg.collect.name}: reward per episode of a fixed random policy (no learning)"
+        viz.plot_learning_curve(series["step"], series["episode_reward"], path, title=title)
         tracker.log_artifact(path, "pictures")
     if planned is not None:
         with open(planned.path / "quotient.pkl", "rb") as fh:
