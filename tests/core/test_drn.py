@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from opi_runner.classifiers import drn
 from opi_runner.classifiers.drn import (
     DilatedResidualNetwork,
     DRNBlockClassifier,
@@ -231,7 +232,103 @@ def test_learns_a_separable_labelling() -> None:
     predicted = clf.predict(test_states, test_actions)
     for block in range(3):  # every block, not just the majority "outside" one
         assert np.mean(predicted[test_labels == block] == block) >= 0.85
-    assert 0.0 < metrics["temperature"] and metrics["val_nll_calibrated"] <= metrics["val_nll"]
+
+
+def test_fit_keeps_the_weights_of_the_best_validation_step(monkeypatch) -> None:
+    """Evaluations at steps 2, 4, 6 score 0.3, 0.9, 0.9: the weights kept are step 6's (ties
+    prefer the later step), not the last step's nor step 4's; then 0.3, 0.9, 0.5: step 4's."""
+    states, actions, labels = square_world(48, seed=6)
+    for scores, best in (([0.3, 0.9, 0.5], 4), ([0.3, 0.9, 0.9], 6)):
+        clf = small_classifier(steps=7, eval_every=2, calibrate=False)
+        snapshots: list[dict] = []
+        pending = list(scores)
+
+        def scored(y_true, y_pred, clf=clf, snapshots=snapshots, pending=pending) -> float:
+            snapshots.append({k: v.detach().clone() for k, v in clf.network_.state_dict().items()})
+            return pending.pop(0) if pending else -1.0  # after training: the final report
+
+        monkeypatch.setattr(drn, "_balanced_accuracy", scored)
+        metrics = clf.fit(states, actions, labels, 3, seed=0)
+        assert len(snapshots) == 5  # steps 2, 4, 6, the last step (7), then the final report
+        assert metrics["best_step"] == best
+        kept = clf.network_.state_dict()
+        for name, value in snapshots[best // 2 - 1].items():
+            torch.testing.assert_close(kept[name], value, rtol=0, atol=0)
+        assert any(not torch.equal(kept[k], v) for k, v in snapshots[3].items())  # not the last step's
+
+
+def record_training_batches(clf: DRNBlockClassifier) -> list[np.ndarray]:
+    """Spy on the logits computed in training mode: the actions of every training batch."""
+    batches: list[np.ndarray] = []
+    logits_at = clf._logits_at
+
+    def spy(images, hand, actions):
+        if clf.network_.training:
+            batches.append(np.array(actions))
+        return logits_at(images, hand, actions)
+
+    clf._logits_at = spy  # type: ignore[method-assign]
+    return batches
+
+
+@pytest.mark.parametrize("oversample", [True, False])
+def test_training_batches_oversample_minorities_from_the_training_split_only(oversample: bool) -> None:
+    states, _, _ = square_world(66, seed=7)
+    actions = np.random.default_rng(7).permutation(SIZE * SIZE)[:66]  # one distinct action per example
+    labels = np.array([0] * 48 + [1] * 12 + [2] * 6)
+    train, val = stratified_split(labels, 0.25, seed=0)
+    train_counts = np.bincount(labels[train], minlength=3)
+    largest = int(train_counts.max())
+    epoch = 3 * largest if oversample else len(train)  # one pass over the (oversampled) pool
+    batch = max(b for b in range(1, 21) if epoch % b == 0)  # steps * batch = exactly one pass
+    clf = small_classifier(
+        steps=epoch // batch, batch_size=batch, eval_every=1000, val_fraction=0.25, oversample=oversample
+    )
+    batches = record_training_batches(clf)
+    clf.fit(states, actions, labels, 3, seed=0)
+    seen = np.concatenate(batches)
+    assert len(batches) == epoch // batch and len(seen) == epoch
+    example = {int(a): i for i, a in enumerate(actions)}
+    index = np.array([example[int(a)] for a in seen])
+    assert not np.isin(index, val).any()  # the held-out split is never trained on
+    assert set(train.tolist()) <= set(index.tolist())  # every training example is used
+    counts = np.bincount(labels[index], minlength=3)
+    assert counts.tolist() == ([largest] * 3 if oversample else train_counts.tolist())
+
+
+def network_logits(clf: DRNBlockClassifier, states: dict, actions: np.ndarray) -> np.ndarray:
+    """Uncalibrated logits at each action's pixel, straight from the network."""
+    with torch.no_grad():
+        maps = clf.network_.eval()(torch.from_numpy(states["image"]), torch.from_numpy(states["hand"]))
+    flat = maps.flatten(2).numpy()
+    return flat[np.arange(len(actions)), :, actions]
+
+
+def test_fit_calibrates_on_the_validation_split_and_predictions_apply_the_temperature() -> None:
+    states, actions, labels = square_world(48, seed=8)
+    clf = small_classifier(steps=6, batch_size=16, eval_every=3, learning_rate=0.05)
+    metrics = clf.fit(states, actions, labels, 3, seed=0)
+    _, val = stratified_split(labels, clf.val_fraction, seed=0)
+    logits = network_logits(clf, states, actions)
+    temperature, before, after = fit_temperature(logits[val], labels[val])
+    assert clf.temperature_ == pytest.approx(temperature, rel=1e-3) and abs(clf.temperature_ - 1.0) > 0.05
+    assert metrics["temperature"] == clf.temperature_
+    assert metrics["val_nll"] == pytest.approx(before, rel=1e-4)
+    assert metrics["val_nll_calibrated"] == pytest.approx(after, rel=1e-4)
+
+    def softmax(z: np.ndarray) -> np.ndarray:
+        e = np.exp(z - z.max(axis=1, keepdims=True))
+        return e / e.sum(axis=1, keepdims=True)
+
+    for t in (clf.temperature_, 3.0):  # the fitted temperature, and any other one set later
+        clf.temperature_ = t
+        np.testing.assert_allclose(clf.predict_proba(states, actions), softmax(logits / t), rtol=1e-4, atol=1e-6)
+        _, confidence = clf.predict_all_actions({k: v[:1] for k, v in states.items()})
+        np.testing.assert_allclose(confidence[0, actions[:1]], softmax(logits[:1] / t).max(axis=1), rtol=1e-4)
+
+    uncalibrated = small_classifier(steps=6, batch_size=16, eval_every=3, learning_rate=0.05, calibrate=False)
+    metrics = uncalibrated.fit(states, actions, labels, 3, seed=0)
+    assert uncalibrated.temperature_ == 1.0 and metrics["val_nll_calibrated"] == metrics["val_nll"]
 
 
 def test_fitted_classifier_survives_pickling(fitted) -> None:
