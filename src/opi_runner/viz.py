@@ -491,6 +491,6 @@ def plot_learning_curve(
     ax.set_xlabel("time step")
     ax.set_ylabel("episode reward")
     ax.set_title(title or "reward per episode")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(figure, path)
