@@ -4,8 +4,9 @@
 # CPU thread at 112x112, and so does its finer 56x56 variant (make bench); the slim network
 # below keeps the finer variant's output stride of 4 (14x14 Q-maps, every puck has a greedy
 # pixel: tests/pipeline/test_config.py) with fewer and smaller filters, ~6x cheaper (~40 ms).
-# It learns 2-puck stacking to 100% in ~2 000 steps. Budgets: 10 000 transfer steps, epsilon
-# over the first 2 500.
+# It learns 2-puck stacking to 100% in ~2 000 steps. Transfer (Table 1): the paper's epsilon
+# schedule (10 000 steps, SPEC 5) and a 20 000-step budget, which with stop_at_target lets the
+# late trials finish (the paper's baselines need 3 400-10 200 steps).
 scale:
   name: small
   pucks_cells: 2
@@ -20,4 +21,5 @@ collect:
     second_stride: 1
     conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
 transfer:
-  steps: 10000
+  steps: 20000
+  exploration_steps: 10000

@@ -23,3 +23,5 @@ collect:
     conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
 transfer:
   steps: 300
+  # Shorter than the paper's 10 000: smoke reproduces nothing.
+  exploration_steps: 100

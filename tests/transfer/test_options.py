@@ -8,9 +8,11 @@ import pytest
 from stacking import EMPTY, FULL, GOAL, PixelOracle, stacking_quotient  # noqa: F401
 
 import opi_runner  # noqa: F401  (registers the opi/ envs)
-from opi_runner.transfer.options import Option, OptionSet, OptionValues
+from opi_runner.quotient import QuotientMDP
+from opi_runner.transfer.options import Option, OptionSet, OptionValues, states_reaching
 
 KW = {"num_cells": 2, "cell_size": 28}  # 56x56
+REFERENCE = {"alpha": 0.1, "epsilon": 0.1, "gamma": 0.9}
 
 
 @pytest.fixture
@@ -73,6 +75,66 @@ def test_option_to_the_source_goal_stops_after_a_goal_block_action(options) -> N
     assert obs["hand"] == 0 and max(env.unwrapped.get_layout().heights) == 2  # pick, then stack
 
 
+# ------------------------------------------------------------------- unreachable targets
+EXTRA = 3  # a fourth abstract state, key {stack}: the oracle never produces it
+
+
+def quotient_with(block_next: list[int]) -> QuotientMDP:
+    """The stacking states plus EXTRA; ``block_next`` of pick, miss, stack, ground."""
+    keys = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 0], [0, 0, 1, 0]], dtype=bool)
+    return QuotientMDP(keys, np.array(block_next), np.array([0.0, 0.0, 10.0, 0.0]), GOAL, np.array([EMPTY]))
+
+
+def run_option(option: Option, seed: int = 0) -> tuple[int, dict]:
+    env = gym.make("opi/PucksStack3-v0", **KW)
+    obs, _ = env.reset(seed=seed)
+    option.reset()
+    while (action := option.step(obs)) is not None:
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    return option.steps_taken, obs
+
+
+def test_states_reaching_follow_the_blocks_and_stop_at_the_goal() -> None:
+    quotient = stacking_quotient()
+    np.testing.assert_array_equal(states_reaching(quotient, FULL), [True, True, False])
+    np.testing.assert_array_equal(states_reaching(quotient, EMPTY), [True, True, False])
+    np.testing.assert_array_equal(states_reaching(quotient, GOAL), [True, True, True])
+    # Pick loops back to empty: nothing leads to full any more, and full only to the goal.
+    no_full = quotient_with([EMPTY, EMPTY, GOAL, FULL])
+    np.testing.assert_array_equal(states_reaching(no_full, FULL), [False, True, False, False])
+    np.testing.assert_array_equal(states_reaching(no_full, EMPTY), [True, False, False, False])
+
+
+def test_option_whose_target_the_quotient_cannot_reach_terminates_at_once() -> None:
+    oracle = PixelOracle(56)
+    reachable = OptionSet.from_quotient(quotient_with([FULL, EMPTY, GOAL, EMPTY]), oracle, tc=0.5, rng=0)
+    unreachable = OptionSet.from_quotient(quotient_with([EMPTY, EMPTY, GOAL, FULL]), oracle, tc=0.5, rng=0)
+    assert run_option(reachable[FULL])[0] == 1  # a pick
+    # No block leads to full: the option hands the episode to the DQN before acting.
+    assert run_option(unreachable[FULL])[0] == 0
+
+
+def test_option_ends_where_its_target_became_unreachable() -> None:
+    # The quotient believes a pick leads to EXTRA; the oracle says the hand is full, and from
+    # full no block leads to EXTRA: the option ends after its pick, its target unreached.
+    option = OptionSet.from_quotient(quotient_with([EXTRA, EMPTY, GOAL, FULL]), PixelOracle(56), tc=0.5, rng=0)[EXTRA]
+    steps, obs = run_option(option)
+    assert steps == 1 and obs["hand"] == 1
+    assert option.policy.abstract_state(obs) == FULL != EXTRA
+
+
+def test_option_whose_target_never_shows_runs_to_its_cap() -> None:
+    # Reachable in the quotient (miss leads to EXTRA) but the oracle never produces its key:
+    # the option misses until the cap (the transfer.option_max_length setting).
+    quotient = quotient_with([FULL, EXTRA, GOAL, EMPTY])
+    for cap in (3, 7):
+        option = OptionSet.from_quotient(quotient, PixelOracle(56), tc=0.5, rng=0, max_length=cap)[EXTRA]
+        steps, obs = run_option(option)
+        assert steps == cap and obs["hand"] == 0
+
+
 def test_max_length_stops_an_option(options) -> None:
     _, oracle = options
     quotient = stacking_quotient()
@@ -124,7 +186,7 @@ def test_discounted_return_and_monte_carlo_update() -> None:
 
 
 def test_greedy_choice_and_random_ties() -> None:
-    greedy = OptionValues(3, epsilon=0.0, rng=1)
+    greedy = OptionValues(3, **{**REFERENCE, "epsilon": 0.0}, rng=1)
     assert {greedy.choose() for _ in range(200)} == {0, 1, 2, 3}  # all tied at 0
     greedy.values[:] = [0.0, 2.0, 2.0, -1.0]
     assert {greedy.choose() for _ in range(200)} == {1, 2}
@@ -134,7 +196,7 @@ def test_greedy_choice_and_random_ties() -> None:
 
 def test_epsilon_greedy_explores_at_rate_epsilon() -> None:
     n, draws, epsilon = 4, 20_000, 0.1
-    values = OptionValues(n, epsilon=epsilon, rng=2)
+    values = OptionValues(n, **{**REFERENCE, "epsilon": epsilon}, rng=2)
     values.values[3] = 1.0
     counts = np.bincount([values.choose() for _ in range(draws)], minlength=n + 1)
     # Greedy index 3 gets 1 - eps + eps / (n + 1); every other one eps / (n + 1).
@@ -145,7 +207,7 @@ def test_epsilon_greedy_explores_at_rate_epsilon() -> None:
 
 def test_choices_are_seeded() -> None:
     def run(seed: int) -> list[int]:
-        values = OptionValues(5, epsilon=0.5, rng=seed)
+        values = OptionValues(5, **{**REFERENCE, "epsilon": 0.5}, rng=seed)
         return [values.choose() for _ in range(100)]
 
     assert run(7) == run(7)
@@ -163,4 +225,4 @@ def test_choices_are_seeded() -> None:
 )
 def test_option_values_reject_bad_parameters(kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
-        OptionValues(**kwargs)
+        OptionValues(**{**REFERENCE, **kwargs})

@@ -20,7 +20,13 @@ from opi_runner.opi import OPIConfig, online_partition_iteration
 from opi_runner.quotient import QuotientMDP
 from opi_runner.transfer.metrics import steps_to_success_rate
 from opi_runner.transfer.options import OptionValues
-from opi_runner.transfer.train import OptionsDQN, TransferConfig, load_source_weights, train_on_target
+from opi_runner.transfer.train import (
+    OptionsDQN,
+    TransferConfig,
+    TransferSource,
+    load_source_weights,
+    train_on_target,
+)
 
 KW = {"num_cells": 2, "cell_size": 28}  # 56x56 with the finer network (SPEC 8)
 SIZE = 56
@@ -34,11 +40,18 @@ FEW_UPDATES = dataclasses.replace(NO_UPDATES, learning_starts=40, batch_size=8, 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def oracle_run(env_id=STACK3, config=NO_UPDATES, steps=200, seed=0, **kwargs):
-    kwargs.setdefault("option_epsilon", 1.0)  # every option gets tried
-    return train_on_target(
-        "options", env_id, KW, config, steps, seed, stacking_quotient(), PixelOracle(SIZE), 0.5, device="cpu", **kwargs
-    )
+ORACLE = TransferSource(stacking_quotient(), PixelOracle(SIZE), tc=0.5)
+
+
+def train(method, env_id=STACK3, dqn=NO_UPDATES, steps=200, seed=0, source=TransferSource(), **settings):
+    """train_on_target on CPU; ``settings`` are TransferConfig fields."""
+    config = TransferConfig(method=method, steps=steps, **settings)
+    return train_on_target(config, source, env_id, KW, dqn, seed=seed, device="cpu")
+
+
+def oracle_run(env_id=STACK3, config=NO_UPDATES, steps=200, seed=0, **settings):
+    settings.setdefault("option_epsilon", 1.0)  # every option gets tried
+    return train("options", env_id, config, steps, seed, ORACLE, **settings)
 
 
 def sample_observations(seed: int, n: int = 4) -> dict[str, th.Tensor]:
@@ -92,7 +105,7 @@ def test_options_run_their_length_then_the_dqn_acts() -> None:
 def test_option_values_are_the_monte_carlo_estimates_of_the_episode_returns() -> None:
     result = oracle_run(env_id=STACK2, steps=300, option_epsilon=0.2)
     model = result.model
-    replay = OptionValues(len(model.option_set), alpha=0.1, gamma=0.9)
+    replay = OptionValues(len(model.option_set), alpha=0.1, epsilon=0.2, gamma=0.9)
     for choice, rewards_len, success in zip(model.episode_choices, result.episode_lengths, result.episode_successes):
         rewards = np.zeros(rewards_len)
         rewards[-1] = 10.0 if success else 0.0
@@ -103,6 +116,25 @@ def test_option_values_are_the_monte_carlo_estimates_of_the_episode_returns() ->
     )
     # The goal option of the source (a 2-stack) solves stack 2 and becomes the greedy choice.
     assert int(np.argmax(result.option_values)) == GOAL
+
+
+@pytest.mark.parametrize("stop_at_target", [False, True])
+def test_every_finished_episode_has_its_option_record(stop_at_target: bool) -> None:
+    result = oracle_run(
+        env_id=STACK2, steps=300, option_epsilon=0.0, window=10, rate=0.8, stop_at_target=stop_at_target
+    )
+    model = result.model
+    episodes = len(result.episode_end_steps)
+    assert episodes > 10
+    for name in ("episode_returns", "episode_lengths", "episode_successes", "episode_options", "episode_option_steps"):
+        assert len(getattr(result, name)) == episodes, name
+    assert len(model.episode_choices) == len(model.episode_discounted_returns) == episodes
+    # Every episode updated its option value, the one training stopped in included.
+    assert model.option_values.counts.sum() == episodes
+    if stop_at_target:
+        assert result.num_timesteps == result.episode_end_steps[-1] == result.steps_to_80pct < 300
+    else:
+        assert result.num_timesteps == 300
 
 
 def test_episodes_and_the_metric_are_consistent() -> None:
@@ -135,13 +167,16 @@ def test_stop_at_target_ends_the_run_where_the_metric_is_reached() -> None:
 
 
 def test_options_agent_follows_the_baseline_epsilon_schedule() -> None:
-    config = dataclasses.replace(NO_UPDATES, exploration_steps=100)
-    options = oracle_run(config=config, steps=150)
-    baseline = train_on_target("baseline", STACK3, KW, config, 150, 0, device="cpu")
-    assert options.epsilon[0] == 1.0
+    # The transfer's own schedule, not the DQN config's (the source collection's, 40 000 here).
+    assert NO_UPDATES.exploration_steps != 100
+    options = oracle_run(steps=150, exploration_steps=100)
+    baseline = train("baseline", steps=150, exploration_steps=100)
     np.testing.assert_array_equal(options.epsilon, baseline.epsilon)
     np.testing.assert_array_equal(options.epsilon_step, np.arange(1, 151))
-    assert options.epsilon[-1] == pytest.approx(NO_UPDATES.exploration_final_eps)
+    # Recorded at each step before SB3 moves the schedule on: step k acts with the epsilon
+    # after k - 1 steps, linear from 1.0 to 0.1 over 100 steps.
+    done = options.epsilon_step - 1
+    np.testing.assert_allclose(options.epsilon, np.maximum(1.0 - 0.9 * done / 100, 0.1))
 
 
 def test_options_agent_saves_as_a_plain_dqn(tmp_path) -> None:
@@ -177,8 +212,8 @@ def source_dqn(tmp_path_factory):
 
 def test_share_weights_starts_from_the_source_q_values(source_dqn) -> None:
     source, path = source_dqn
-    shared = train_on_target("share_weights", STACK3, KW, NO_UPDATES, 60, 0, source_dqn_path=path, device="cpu")
-    baseline = train_on_target("baseline", STACK3, KW, NO_UPDATES, 60, 0, device="cpu")
+    shared = train("share_weights", steps=60, source=TransferSource(dqn_path=path))
+    baseline = train("baseline", steps=60)
     obs = sample_observations(seed=50)
     with th.no_grad():
         q_source = source.q_net(obs)
@@ -194,7 +229,7 @@ def test_share_weights_starts_from_the_source_q_values(source_dqn) -> None:
 
 
 def test_baseline_trains_and_records_episodes() -> None:
-    result = train_on_target("baseline", STACK2, KW, FEW_UPDATES, 96, 0, device="cpu")  # 12 rollouts of 8
+    result = train("baseline", STACK2, FEW_UPDATES, 96)  # 12 rollouts of 8
     assert result.model._n_updates > 0 and len(result.loss) == len(result.loss_step) > 0
     np.testing.assert_array_equal(result.episode_end_steps, np.cumsum(result.episode_lengths))
     assert result.num_timesteps == 96 and len(result.epsilon) == 96
@@ -217,6 +252,7 @@ def test_source_weights_of_another_network_are_refused(source_dqn, tmp_path) -> 
     [
         ({"method": "nope"}, "method must be one of"),
         ({"steps": 0}, "steps"),
+        ({"exploration_steps": 0}, "exploration_steps"),
         ({"option_alpha": 0.0}, "option_alpha"),
         ({"option_epsilon": 2.0}, "option_epsilon"),
         ({"option_gamma": 1.5}, "option_gamma"),
@@ -231,25 +267,18 @@ def test_transfer_config_rejects_bad_values(kwargs, match) -> None:
 
 
 def test_train_on_target_rejects_missing_or_mismatched_sources() -> None:
-    with pytest.raises(ValueError, match="needs source_quotient"):
-        train_on_target("options", STACK3, KW, NO_UPDATES, 10, 0)
-    with pytest.raises(ValueError, match="needs source_dqn_path"):
-        train_on_target("share_weights", STACK3, KW, NO_UPDATES, 10, 0)
+    with pytest.raises(ValueError, match="needs the source quotient"):
+        train("options", steps=10)
+    with pytest.raises(ValueError, match="needs the source dqn_path"):
+        train("share_weights", steps=10)
     with pytest.raises(ValueError, match="n_envs = 1"):
-        train_on_target(
-            "options",
-            STACK3,
-            KW,
-            dataclasses.replace(NO_UPDATES, n_envs=2),
-            10,
-            0,
-            stacking_quotient(),
-            PixelOracle(SIZE),
-        )
+        train("options", dqn=dataclasses.replace(NO_UPDATES, n_envs=2), steps=10, source=ORACLE)
+    with pytest.raises(ValueError, match="tc must be in"):
+        train("options", steps=10, source=dataclasses.replace(ORACLE, tc=1.5))
     with pytest.raises(ValueError, match="scores 3136 actions"):
-        train_on_target("options", STACK3, None, NO_UPDATES, 10, 0, stacking_quotient(), PixelOracle(SIZE))  # 112x112
+        train_on_target(TransferConfig(steps=10), ORACLE, STACK3, None, NO_UPDATES, seed=0)  # 112x112
     with pytest.raises(ValueError, match="method must be one of"):
-        train_on_target("dqn", STACK3, KW, NO_UPDATES, 10, 0)
+        train("dqn", steps=10)
 
 
 # ------------------------------------------------------------------ a real source
@@ -276,14 +305,15 @@ def stack2_partition():
 
 def test_options_from_a_real_opi_source_end_to_end(stack2_partition) -> None:
     quotient, classifier = stack2_partition
-    result = train_on_target(
-        "options", STACK3, KW, FEW_UPDATES, 160, 0, quotient, classifier, 0.9, device="cpu", option_epsilon=0.5
+    result = train(
+        "options", STACK3, FEW_UPDATES, 160, 0, TransferSource(quotient, classifier, 0.9), option_epsilon=0.5
     )
     n = quotient.num_states
     np.testing.assert_array_equal(result.option_targets, np.arange(n))
     assert result.option_values.shape == (n + 1,)
     assert len(result.episode_end_steps) == 8 and result.model._n_updates > 0
     assert set(result.episode_options) <= set(range(-1, n)) and (result.episode_options >= 0).any()
-    actors = np.asarray(result.model.step_actors)
+    # Steps of the finished episodes (the run may end inside one).
+    actors = np.asarray(result.model.step_actors)[: result.episode_end_steps[-1]]
     assert (actors >= 0).sum() == result.episode_option_steps.sum()
     assert result.steps_to_80pct == steps_to_success_rate(result.episode_end_steps, result.episode_successes)

@@ -7,17 +7,19 @@ the key); ranges are checked by :func:`validate`, which runs before any compute 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from opi_runner.transfer.config import METHODS, TransferConfig
+
 SCALES = ("smoke", "small", "paper")
 STAGES = ("collect", "partition", "plan", "transfer")
 COLLECTORS = ("random", "mixed", "dqn")
 CLASSIFIERS = ("decision_tree", "knn", "drn")
-TRANSFER_METHODS = ("none", "options", "baseline", "share_weights")
+TRANSFER_METHODS = ("none", *METHODS)
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -112,16 +114,28 @@ class PlanConfig:
 
 
 @dataclass
-class TransferConfig:
+class TransferGroupConfig(TransferConfig):
+    """The ``transfer`` group: a Table 1 pair (conf/transfer/<pair>.yaml) and the transfer
+    settings, which are the fields of :class:`opi_runner.transfer.TransferConfig` (declared,
+    documented and range-checked there only). ``method=none``: no transfer stage."""
+
     name: str = "none"
     method: str = "none"
     source: Optional[str] = None
     target: Optional[str] = None
     # The target task's env config, composed from conf/env by the pair's defaults list.
     target_env: Optional[EnvConfig] = None
-    steps: int = 10_000
-    # End a run once the 80% metric is reached (Table 1 needs only the metric).
-    stop_at_target: bool = False
+
+    def __post_init__(self) -> None:
+        _one_of("transfer.method", self.method, TRANSFER_METHODS)
+        try:
+            self.check_settings()
+        except ValueError as error:
+            raise ConfigError(str(error).replace("TransferConfig.", "transfer.", 1)) from None
+
+    def settings(self) -> TransferConfig:
+        """The algorithm's settings alone (no pair), for :func:`opi_runner.transfer.train.train_on_target`."""
+        return TransferConfig(**{f.name: getattr(self, f.name) for f in fields(TransferConfig)})
 
 
 @dataclass
@@ -146,7 +160,7 @@ class RunConfig:
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     thresholds: ThresholdsConfig = field(default_factory=ThresholdsConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
-    transfer: TransferConfig = field(default_factory=TransferConfig)
+    transfer: TransferGroupConfig = field(default_factory=TransferGroupConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     stages: list[str] = field(default_factory=lambda: list(STAGES))

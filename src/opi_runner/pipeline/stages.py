@@ -459,24 +459,26 @@ def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, pa
 
     def compute(out: Path) -> None:
         from opi_runner.quotient import QuotientMDP
-        from opi_runner.transfer import train_on_target
+        from opi_runner.transfer import TransferSource, train_on_target
 
         result = load_partition(partitioned)
         source_dqn = collected.path / "dqn.zip"
+        source = TransferSource(
+            QuotientMDP.from_partition(result),
+            result.classifier,
+            cfg.thresholds.tc,
+            source_dqn if source_dqn.exists() else None,
+        )
+        dqn = dqn_config(cfg, cfg.transfer.steps)
         trained = train_on_target(
-            cfg.transfer.method,
+            cfg.transfer.settings(),
+            source,
             target.id,
             dict(target.kwargs),
-            dqn_config(cfg, cfg.transfer.steps),
-            steps=cfg.transfer.steps,
+            dqn,
             seed=cfg.seed,
-            source_quotient=QuotientMDP.from_partition(result),
-            source_classifier=result.classifier,
-            source_tc=cfg.thresholds.tc,
-            source_dqn_path=source_dqn if source_dqn.exists() else None,
             device=cfg.device,
             progress=show_progress(),
-            stop_at_target=cfg.transfer.stop_at_target,
         )
         metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
         (out / "metrics.json").write_text(json.dumps(metrics))

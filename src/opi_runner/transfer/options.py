@@ -12,12 +12,23 @@ exception: it was terminal in the source task, so the classifier never learned a
 (its key is the empty goal key, which no live state of the new task can get). The option toward
 the source goal is kept, because it is often the most useful one ("make a stack of two pucks"),
 and it ends right after it took an action whose block leads to the goal in the quotient MDP, i.e.
-when the source model says the source goal configuration was just made. Every option also ends
-when the episode ends and after ``max_length`` steps (a safeguard; the envs truncate at 20).
+when the source model says the source goal configuration was just made.
+
+An option whose target the source quotient MDP cannot reach from the current abstract state
+(no chain of blocks leads there; the goal is absorbing) terminates at once: ``plan_to`` gives
+every block of that state the value 0, so its policy would only wander until the step cap and
+leave the DQN nothing to act on. We terminate rather than shrink the initiation set, because
+the paper fixes the initiation set (all start states) and the option values are learned per
+option, not per state: a chosen option that ends at once hands the episode to the DQN, and its
+value learns what the DQN does from there. A state whose key the source data never had (abstract
+state -1) cannot be judged; the option acts on (every block still has a value). Every option
+also ends when the episode ends and after ``max_length`` steps (a setting,
+``transfer.option_max_length``; by default the episode's 20 steps).
 
 :class:`OptionValues` chooses, at each episode's start, epsilon-greedily among the options and
 "no option" (index ``num_options``) and learns their values by a constant-alpha Monte Carlo
-update toward the episode's discounted return (reference: alpha 0.1, epsilon 0.1, discount 0.9).
+update toward the episode's discounted return (the reference's alpha 0.1, epsilon 0.1 and
+discount 0.9 are :class:`~opi_runner.transfer.config.TransferConfig`'s defaults).
 """
 
 from __future__ import annotations
@@ -30,6 +41,7 @@ import numpy as np
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.quotient import QuotientMDP, QuotientPolicy
 from opi_runner.spaces_util import Observations
+from opi_runner.transfer.config import check_max_length, check_value_settings
 
 DEFAULT_MAX_LENGTH = 20  # the envs' episode length (SPEC 1)
 
@@ -76,12 +88,30 @@ class _LastPredictionCache(StateActionClassifier):
         return self._answer
 
 
+def states_reaching(quotient: QuotientMDP, target: int) -> np.ndarray:
+    """``(m,)`` bool: which abstract states have a chain of blocks to ``target`` in ``quotient``
+    (the target itself included). The goal is absorbing: no chain goes on from it."""
+    reaches = np.zeros(quotient.num_states, dtype=bool)
+    reaches[target] = True
+    # Fixed point over the block edges (m is a handful of states: a few sweeps).
+    changed = True
+    while changed:
+        into = reaches[quotient.block_next]  # blocks leading into a reaching state
+        new = reaches | (quotient.keys & into[None, :]).any(axis=1)
+        if quotient.goal_state >= 0 and quotient.goal_state != target:
+            new[quotient.goal_state] = False
+        changed = bool((new != reaches).any())
+        reaches = new
+    return reaches
+
+
 class Option:
     """An option that drives the new task toward one abstract state of the source quotient MDP.
 
     Call :meth:`reset` when the option is started, then at every step :meth:`step` (or
     :meth:`terminated` and :meth:`act`): it returns the option's action, or None once the
-    option has terminated.
+    option has terminated (at the target, where the source quotient cannot reach it, or
+    after ``max_length`` steps: see the module docstring).
 
     :param target: the target abstract state of the source quotient MDP.
     :param policy: acts with ``q_values = quotient.plan_to(target)``.
@@ -92,11 +122,14 @@ class Option:
         quotient = policy.quotient
         if not 0 <= int(target) < quotient.num_states:
             raise ValueError(f"Option: target must be in [0, {quotient.num_states}), got {target!r}")
-        if int(max_length) != max_length or max_length < 1:
-            raise ValueError(f"Option: max_length must be an integer >= 1, got {max_length!r}")
+        try:
+            check_max_length(max_length)
+        except ValueError as error:
+            raise ValueError(f"Option: {error}") from None
         self.target = int(target)
         self.policy = policy
         self.max_length = int(max_length)
+        self.reaches = states_reaching(quotient, self.target)
         self.steps_taken = 0
         self._last_block = -1
 
@@ -114,10 +147,14 @@ class Option:
         """The termination condition beta at observation ``obs`` (one state, no batch axis)."""
         if self.steps_taken >= self.max_length:
             return True
-        if self.targets_goal:
-            # The goal has no key the classifier can produce: trust the quotient's transition.
-            return self._last_block >= 0 and int(self.policy.quotient.block_next[self._last_block]) == self.target
-        return self.policy.abstract_state(obs) == self.target
+        # The goal has no key the classifier can produce: trust the quotient's transition.
+        if self.targets_goal and self._last_block >= 0:
+            if int(self.policy.quotient.block_next[self._last_block]) == self.target:
+                return True
+        state = self.policy.abstract_state(obs)
+        if state == self.target:
+            return True
+        return state >= 0 and not self.reaches[state]
 
     def act(self, obs: Any) -> int:
         """The option's action in ``obs``; counts the step."""
@@ -198,28 +235,26 @@ class OptionValues:
     the greedy choice breaks ties uniformly at random.
 
     :param num_options: number of options (>= 0).
-    :param alpha: constant Monte Carlo step size in (0, 1] (reference 0.1).
-    :param epsilon: probability of a uniformly random choice, in [0, 1] (reference 0.1).
-    :param gamma: discount of the episode return, in [0, 1] (reference 0.9).
+    :param alpha: constant Monte Carlo step size in (0, 1] (``TransferConfig.option_alpha``).
+    :param epsilon: probability of a uniformly random choice, in [0, 1] (``option_epsilon``).
+    :param gamma: discount of the episode return, in [0, 1] (``option_gamma``).
     :param rng: a numpy Generator or a seed.
     """
 
     def __init__(
         self,
         num_options: int,
-        alpha: float = 0.1,
-        epsilon: float = 0.1,
-        gamma: float = 0.9,
+        alpha: float,
+        epsilon: float,
+        gamma: float,
         rng: np.random.Generator | int | None = None,
     ) -> None:
         if int(num_options) != num_options or num_options < 0:
             raise ValueError(f"OptionValues: num_options must be an integer >= 0, got {num_options!r}")
-        if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"OptionValues: alpha must be in (0, 1], got {alpha!r}")
-        if not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"OptionValues: epsilon must be in [0, 1], got {epsilon!r}")
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"OptionValues: gamma must be in [0, 1], got {gamma!r}")
+        try:
+            check_value_settings(alpha, epsilon, gamma)
+        except ValueError as error:
+            raise ValueError(f"OptionValues: {error}") from None
         self.num_options = int(num_options)
         self.alpha = float(alpha)
         self.epsilon = float(epsilon)

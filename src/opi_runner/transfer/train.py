@@ -1,7 +1,8 @@
 """Learning a target task with options from a source task, and the two DQN baselines (Table 1).
 
 Three methods, all the same stable-baselines3 DQN (:func:`~opi_runner.dqn.collect.make_dqn`,
-same hyperparameters, same epsilon schedule over env steps), differing only where the paper's
+same hyperparameters, same epsilon schedule over env steps: the transfer's own
+``TransferConfig.exploration_steps``, the paper's 10 000), differing only where the paper's
 methods differ (SPEC 5):
 
 * ``"baseline"``: the DQN from scratch.
@@ -21,6 +22,8 @@ methods differ (SPEC 5):
 
 The metric is :func:`~opi_runner.transfer.metrics.steps_to_success_rate` over the episodes of
 the run: the env steps until the goal was reached in 80% of a 50-episode window.
+
+:func:`train_on_target` is :func:`build_agent`, :func:`run` and :func:`result` in a row.
 """
 
 from __future__ import annotations
@@ -33,79 +36,68 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3 import DQN
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
 from opi_runner.quotient import QuotientMDP
+from opi_runner.transfer.config import METHODS, TransferConfig
 from opi_runner.transfer.metrics import required_successes, steps_to_success_rate
 from opi_runner.transfer.options import DEFAULT_MAX_LENGTH, Option, OptionSet, OptionValues
 
-METHODS = ("options", "baseline", "share_weights")
+__all__ = [
+    "METHODS",
+    "OptionsDQN",
+    "TransferConfig",
+    "TransferResult",
+    "TransferSource",
+    "build_agent",
+    "load_source_weights",
+    "result",
+    "run",
+    "train_on_target",
+    "transfer_dqn_config",
+]
+
 NO_OPTION = -1  # TransferResult.episode_options of an episode that ran no option
 _SERIES_POINTS = 1000  # loss and epsilon series are thinned to about this many points
 
 
 @dataclass(frozen=True)
-class TransferConfig:
-    """Settings of one transfer run (SPEC 5); the field names are :func:`train_on_target`'s
-    keyword arguments, so ``train_on_target(**dataclasses.asdict(config), ...)`` works.
+class TransferSource:
+    """What the source task leaves for a transfer run; a method ignores what it does not use.
 
-    :param method: ``"options"``, ``"baseline"`` or ``"share_weights"``.
-    :param steps: env steps to train for (reference 400 000; its epsilon is annealed over a
-        fraction 0.025 of them, i.e. ``DQNConfig.exploration_steps = 10 000``).
-    :param option_alpha: Monte Carlo step size of the option values (reference 0.1).
-    :param option_epsilon: exploration rate of the option choice (reference 0.1).
-    :param option_gamma: discount of the episode return the option values learn (reference 0.9).
-    :param option_max_length: step cap of an option; None: the env's ``max_steps`` (20).
-    :param window: episodes per window of the success-rate metric (50).
-    :param rate: success rate the metric waits for (0.8).
-    :param stop_at_target: end training as soon as the metric is reached: Table 1 needs only
-        the metric, and the rest of the budget cannot change it (the learning curve then ends
-        there too).
+    :param quotient: the source task's quotient MDP (``options``).
+    :param classifier: the source task's final OPI classifier (``options``; it must score the
+        target task's actions: same image size).
+    :param tc: the source's confidence threshold T_c in [0, 1] for the options' state keys.
+    :param dqn_path: the source task's DQN, an SB3 ``.zip`` (``share_weights``).
     """
 
-    method: str = "options"
-    steps: int = 400_000
-    option_alpha: float = 0.1
-    option_epsilon: float = 0.1
-    option_gamma: float = 0.9
-    option_max_length: int | None = None
-    window: int = 50
-    rate: float = 0.8
-    stop_at_target: bool = False
+    quotient: QuotientMDP | None = None
+    classifier: StateActionClassifier | None = None
+    tc: float = 0.0
+    dqn_path: str | Path | None = None
 
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"TransferConfig.method must be one of {METHODS}, got {self.method!r}")
-        if int(self.steps) != self.steps or self.steps < 1:
-            raise ValueError(f"TransferConfig.steps must be an integer >= 1, got {self.steps!r}")
-        if not 0.0 < self.option_alpha <= 1.0:
-            raise ValueError(f"TransferConfig.option_alpha must be in (0, 1], got {self.option_alpha!r}")
-        if not 0.0 <= self.option_epsilon <= 1.0:
-            raise ValueError(f"TransferConfig.option_epsilon must be in [0, 1], got {self.option_epsilon!r}")
-        if not 0.0 <= self.option_gamma <= 1.0:
-            raise ValueError(f"TransferConfig.option_gamma must be in [0, 1], got {self.option_gamma!r}")
-        if self.option_max_length is not None and (
-            int(self.option_max_length) != self.option_max_length or self.option_max_length < 1
-        ):
-            raise ValueError(
-                f"TransferConfig.option_max_length must be None or an integer >= 1, got {self.option_max_length!r}"
-            )
-        if int(self.window) != self.window or self.window < 1:
-            raise ValueError(f"TransferConfig.window must be an integer >= 1, got {self.window!r}")
-        if not 0.0 < self.rate <= 1.0:
-            raise ValueError(f"TransferConfig.rate must be in (0, 1], got {self.rate!r}")
+    def check(self, method: str) -> None:
+        """:raises ValueError: ``method`` needs something this source lacks, or T_c is out of range."""
+        if method == "options":
+            if self.quotient is None or self.classifier is None:
+                raise ValueError("TransferSource: method 'options' needs the source quotient and classifier")
+            if not 0.0 <= self.tc <= 1.0:
+                raise ValueError(f"TransferSource: tc must be in [0, 1], got {self.tc!r}")
+        if method == "share_weights" and self.dqn_path is None:
+            raise ValueError("TransferSource: method 'share_weights' needs the source dqn_path")
 
 
 class OptionsDQN(DQN):
     """SB3's DQN whose episodes may start with an option (Section 3.4).
 
-    Build it with :meth:`from_dqn` from a model made by
-    :func:`~opi_runner.dqn.collect.make_dqn`, so that it shares every hyperparameter with the
-    baselines. One env only (the option state is per episode).
+    Build it with ``make_dqn(env, config, dqn_class=OptionsDQN)``, then :meth:`set_options`, so
+    that it shares every hyperparameter with the baselines. One env only (the option state is
+    per episode).
 
     At the first step of every episode ``option_values.choose()`` picks an option or "no
     option"; a running option acts until it terminates (or the episode ends), then SB3's
@@ -118,37 +110,32 @@ class OptionsDQN(DQN):
     option_set: OptionSet
     option_values: OptionValues
 
-    @classmethod
-    def from_dqn(cls, model: DQN, option_set: OptionSet, option_values: OptionValues) -> OptionsDQN:
-        """Turn ``model`` (in place) into an options agent and return it.
+    def set_options(self, option_set: OptionSet, option_values: OptionValues) -> OptionsDQN:
+        """Give the agent its options (before ``learn``) and return it.
 
-        The object keeps its networks, buffer, schedule and seeding from ``make_dqn``; only the
-        action choice and the episode bookkeeping change, as the paper's method changes nothing
-        else of the agent it augments.
+        Build the agent with ``make_dqn(..., dqn_class=OptionsDQN)``, so that it shares every
+        hyperparameter with the baselines: only the action choice and the episode bookkeeping
+        differ, as the paper's method changes nothing else of the agent it augments.
 
         :raises ValueError: more than one env, a non-Discrete action space, or option values
             sized for a different number of options.
         """
-        if model.n_envs != 1:
-            raise ValueError(f"OptionsDQN supports n_envs = 1 only (options run per episode), got {model.n_envs}")
-        if not isinstance(model.action_space, spaces.Discrete):
-            raise ValueError(f"OptionsDQN needs a Discrete action space, got {model.action_space}")
+        if self.n_envs != 1:
+            raise ValueError(f"OptionsDQN supports n_envs = 1 only (options run per episode), got {self.n_envs}")
+        if not isinstance(self.action_space, spaces.Discrete):
+            raise ValueError(f"OptionsDQN needs a Discrete action space, got {self.action_space}")
         if option_values.num_options != len(option_set):
             raise ValueError(
                 f"option_values has {option_values.num_options} options but option_set has {len(option_set)}"
             )
-        # Re-class rather than rebuild: make_dqn is the one place the DQN is configured and it
-        # takes no class argument; OptionsDQN adds no slots, so the swap is safe.
-        model.__class__ = cls
-        assert isinstance(model, OptionsDQN)
-        model.option_set = option_set
-        model.option_values = option_values
-        model.episode_choices = []
-        model.episode_option_steps = []
-        model.episode_discounted_returns = []
-        model.step_actors = []
-        model._new_episode()
-        return model
+        self.option_set = option_set
+        self.option_values = option_values
+        self.episode_choices: list[int] = []
+        self.episode_option_steps: list[int] = []
+        self.episode_discounted_returns: list[float] = []
+        self.step_actors: list[int] = []
+        self._new_episode()
+        return self
 
     def _new_episode(self) -> None:
         self._choice_pending = True
@@ -165,6 +152,8 @@ class OptionsDQN(DQN):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
+        if not hasattr(self, "option_set"):
+            raise RuntimeError("OptionsDQN.learn: call set_options first")
         fresh = reset_num_timesteps or self._last_obs is None  # SB3 resets the env exactly then
         out = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if fresh:
@@ -195,18 +184,23 @@ class OptionsDQN(DQN):
         self.step_actors.append(-1)
         return super()._sample_action(learning_starts, action_noise, n_envs)
 
-    def _store_transition(
-        self,
-        replay_buffer: Any,
-        buffer_action: np.ndarray,
-        new_obs: Any,
-        reward: np.ndarray,
-        dones: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        self._rewards.append(float(reward[0]))
-        if dones[0]:
+    def _init_callback(self, callback: Any, progress_bar: bool = False) -> BaseCallback:
+        # The episode bookkeeping is a callback, not part of _store_transition: when a callback
+        # stops training (stop_at_target), SB3 returns before _store_transition, and the last
+        # episode's value update and record were lost; a CallbackList calls all its callbacks.
+        if callback is None:
+            callbacks: list[BaseCallback] = []
+        elif isinstance(callback, list):
+            callbacks = list(callback)
+        else:
+            callbacks = [callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)]
+        return super()._init_callback([_OptionEpisodes(), *callbacks], progress_bar)
+
+    def _end_step(self, reward: float, done: bool) -> None:
+        """Per-episode bookkeeping after each env step; at an episode's end, the Monte Carlo
+        update of the chosen value."""
+        self._rewards.append(float(reward))
+        if done:
             episode_return = self.option_values.discounted_return(self._rewards)
             self.option_values.update(self._choice, episode_return)
             self.episode_choices.append(self._choice)
@@ -227,6 +221,16 @@ class OptionsDQN(DQN):
             "_rewards",
         ]
         return [*super()._excluded_save_params(), *extra]
+
+
+class _OptionEpisodes(BaseCallback):
+    """Calls :meth:`OptionsDQN._end_step` with each env step's reward and done flag."""
+
+    def _on_step(self) -> bool:
+        model = self.model
+        assert isinstance(model, OptionsDQN)
+        model._end_step(float(self.locals["rewards"][0]), bool(self.locals["dones"][0]))
+        return True
 
 
 def _space_shapes(space: Any) -> dict[str, tuple[int, ...]] | None:
@@ -380,128 +384,118 @@ def _env_max_steps(vec_env: Any) -> int:
     return int(getattr(env, "max_steps", DEFAULT_MAX_LENGTH))
 
 
-def train_on_target(
-    method: str,
+def transfer_dqn_config(config: TransferConfig, dqn: DQNConfig) -> DQNConfig:
+    """The target task's DQN: ``dqn`` with the transfer's budget and epsilon schedule
+    (``config.steps`` and ``config.exploration_steps``, not the source collection's)."""
+    return replace(dqn, total_steps=int(config.steps), exploration_steps=int(config.exploration_steps))
+
+
+def _options(config: TransferConfig, source: TransferSource, vec_env: Any, seed: int) -> tuple[OptionSet, OptionValues]:
+    assert source.quotient is not None and source.classifier is not None  # TransferSource.check
+    num_actions = int(vec_env.action_space.n)
+    if source.classifier.num_actions != num_actions:
+        raise ValueError(
+            f"train_on_target: the source classifier scores {source.classifier.num_actions} actions, "
+            f"the target env has {num_actions} (train them at the same image size)"
+        )
+    options_seed, values_seed = np.random.SeedSequence(seed).spawn(2)
+    max_length = config.option_max_length if config.option_max_length is not None else _env_max_steps(vec_env)
+    option_set = OptionSet.from_quotient(
+        source.quotient, source.classifier, tc=source.tc, rng=np.random.default_rng(options_seed), max_length=max_length
+    )
+    values = OptionValues(
+        len(option_set),
+        alpha=config.option_alpha,
+        epsilon=config.option_epsilon,
+        gamma=config.option_gamma,
+        rng=np.random.default_rng(values_seed),
+    )
+    return option_set, values
+
+
+def build_agent(
+    config: TransferConfig,
+    source: TransferSource,
     env_id: str,
     env_kwargs: dict[str, Any] | None,
-    dqn_config: DQNConfig,
-    steps: int,
-    seed: int,
-    source_quotient: QuotientMDP | None = None,
-    source_classifier: StateActionClassifier | None = None,
-    source_tc: float = 0.0,
-    source_dqn_path: str | Path | None = None,
-    device: str = "auto",
-    progress: bool = False,
+    dqn: DQNConfig,
     *,
-    option_alpha: float = 0.1,
-    option_epsilon: float = 0.1,
-    option_gamma: float = 0.9,
-    option_max_length: int | None = None,
-    window: int = 50,
-    rate: float = 0.8,
-    stop_at_target: bool = False,
-    callback: BaseCallback | None = None,
-) -> TransferResult:
-    """Train the DQN on a target task with one transfer method and measure steps to 80% success.
+    seed: int,
+    device: str = "auto",
+) -> DQN:
+    """The target task's agent for ``config.method``, ready to :func:`run`.
 
-    The DQN is :func:`~opi_runner.dqn.collect.make_dqn` with ``dqn_config`` (its
-    ``total_steps`` replaced by ``steps``; the epsilon schedule runs over
-    ``dqn_config.exploration_steps`` env steps). Same seed, same result on CPU. The global
-    torch thread setting is left to the caller.
-
-    :param method: ``"options"``, ``"baseline"`` or ``"share_weights"``.
+    :param config: the transfer settings.
+    :param source: what the source task left (see :class:`TransferSource`).
     :param env_id: Gymnasium id of the target pucks-world task.
     :param env_kwargs: keyword arguments for ``gymnasium.make`` (image size etc.; the source
         classifier and DQN must have been trained at the same image size).
-    :param dqn_config: DQN hyperparameters (``n_envs`` must be 1 for options).
-    :param steps: env steps to train for.
+    :param dqn: DQN hyperparameters (``n_envs`` must be 1 for options); its budget and epsilon
+        schedule are replaced by the transfer's (:func:`transfer_dqn_config`).
     :param seed: seeds SB3 (python, numpy, torch), the envs, the option choice and the
         options' action sampling.
-    :param source_quotient: the source task's quotient MDP (options).
-    :param source_classifier: the source task's final OPI classifier (options).
-    :param source_tc: the source's confidence threshold T_c (options).
-    :param source_dqn_path: the source task's DQN, an SB3 ``.zip`` (share_weights).
     :param device: torch device of the DQN.
-    :param progress: show SB3's progress bar.
-    :param option_alpha: see :class:`TransferConfig` (also ``option_epsilon``,
-        ``option_gamma``, ``option_max_length``, ``window``, ``rate``, ``stop_at_target``). Sources a method does
-        not use are ignored.
-    :param callback: an extra SB3 callback, called after the episode recorder at every step.
-    :raises ValueError: a bad setting (see :class:`TransferConfig`), a missing source for the
-        method, options with ``n_envs > 1``, a source classifier whose action count differs
-        from the target env's, or source DQN weights that do not fit.
+    :raises ValueError: a missing source for the method, options with ``n_envs > 1``, a source
+        classifier whose action count differs from the target env's, or source DQN weights
+        that do not fit.
     """
-    config = TransferConfig(
-        method, steps, option_alpha, option_epsilon, option_gamma, option_max_length, window, rate, stop_at_target
-    )
-    if method == "options":
-        if source_quotient is None or source_classifier is None:
-            raise ValueError("train_on_target: method 'options' needs source_quotient and source_classifier")
-        if dqn_config.n_envs != 1:
-            raise ValueError(
-                f"train_on_target: method 'options' supports dqn_config.n_envs = 1 only, got {dqn_config.n_envs}"
-            )
-        if not 0.0 <= source_tc <= 1.0:
-            raise ValueError(f"train_on_target: source_tc must be in [0, 1], got {source_tc!r}")
-    if method == "share_weights" and source_dqn_path is None:
-        raise ValueError("train_on_target: method 'share_weights' needs source_dqn_path")
-    dqn_config = replace(dqn_config, total_steps=int(steps))
-    vec_env = make_vec_env(env_id, n_envs=dqn_config.n_envs, seed=seed, env_kwargs=dict(env_kwargs or {}))
-    model = make_dqn(vec_env, dqn_config, seed=seed, device=device)
+    source.check(config.method)
+    if config.method == "options" and dqn.n_envs != 1:
+        raise ValueError(f"train_on_target: method 'options' supports dqn.n_envs = 1 only, got {dqn.n_envs}")
+    dqn = transfer_dqn_config(config, dqn)
+    vec_env = make_vec_env(env_id, n_envs=dqn.n_envs, seed=seed, env_kwargs=dict(env_kwargs or {}))
+    if config.method == "options":
+        option_set, values = _options(config, source, vec_env, seed)
+        agent = make_dqn(vec_env, dqn, seed=seed, device=device, dqn_class=OptionsDQN)
+        assert isinstance(agent, OptionsDQN)
+        return agent.set_options(option_set, values)
+    agent = make_dqn(vec_env, dqn, seed=seed, device=device)
+    if config.method == "share_weights":
+        assert source.dqn_path is not None  # TransferSource.check
+        load_source_weights(agent, source.dqn_path)
+    return agent
 
-    option_targets = None
-    if method == "share_weights":
-        assert source_dqn_path is not None
-        load_source_weights(model, source_dqn_path)
-    elif method == "options":
-        assert source_quotient is not None and source_classifier is not None
-        num_actions = int(model.action_space.n)  # type: ignore[attr-defined]
-        if source_classifier.num_actions != num_actions:
-            raise ValueError(
-                f"train_on_target: the source classifier scores {source_classifier.num_actions} actions, "
-                f"the target env {env_id} has {num_actions} (train them at the same image size)"
-            )
-        options_seed, values_seed = np.random.SeedSequence(seed).spawn(2)
-        max_length = option_max_length if option_max_length is not None else _env_max_steps(vec_env)
-        option_set = OptionSet.from_quotient(
-            source_quotient,
-            source_classifier,
-            tc=source_tc,
-            rng=np.random.default_rng(options_seed),
-            max_length=max_length,
-        )
-        values = OptionValues(
-            len(option_set), option_alpha, option_epsilon, option_gamma, rng=np.random.default_rng(values_seed)
-        )
-        model = OptionsDQN.from_dqn(model, option_set, values)
-        option_targets = option_set.targets
 
+def run(
+    agent: DQN, config: TransferConfig, progress: bool = False, callback: BaseCallback | None = None
+) -> tuple[_EpisodeRecorder, float]:
+    """Train ``agent`` for ``config.steps`` (or until the metric, with ``stop_at_target``).
+
+    :param callback: an extra SB3 callback, called after the episode recorder at every step.
+    :returns: the episode recorder and the seconds spent in ``learn``.
+    """
     recorder = _EpisodeRecorder(
-        every=max(1, int(steps) // dqn_config.n_envs // _SERIES_POINTS),
-        stop_window=(window, rate) if stop_at_target else None,
+        every=max(1, int(config.steps) // agent.n_envs // _SERIES_POINTS),
+        stop_window=(config.window, config.rate) if config.stop_at_target else None,
     )
     callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
     start = time.perf_counter()
-    model.learn(
-        total_timesteps=int(steps),
+    agent.learn(
+        total_timesteps=int(config.steps),
         callback=CallbackList(callbacks),
         log_interval=None,  # type: ignore[arg-type]  (None: SB3 never dumps its logs)
         progress_bar=progress,
     )
-    wall = time.perf_counter() - start
+    return recorder, time.perf_counter() - start
 
+
+def result(
+    agent: DQN, config: TransferConfig, env_id: str, seed: int, recorder: _EpisodeRecorder, wall: float
+) -> TransferResult:
+    """The :class:`TransferResult` of a :func:`run`: per-episode arrays, the metric, the series."""
     episodes = len(recorder.end_steps)
-    if isinstance(model, OptionsDQN):
-        no_option = model.option_values.no_option
-        choices = np.asarray(model.episode_choices[:episodes], dtype=np.int64)
-        episode_options = np.where(choices == no_option, NO_OPTION, choices)
-        option_steps = np.asarray(model.episode_option_steps[:episodes], dtype=np.int64)
-        option_values = model.option_values.values.copy()
+    if isinstance(agent, OptionsDQN):
+        # One record per finished episode, the last one included (also with stop_at_target).
+        assert len(agent.episode_choices) == episodes, (len(agent.episode_choices), episodes)
+        choices = np.asarray(agent.episode_choices, dtype=np.int64)
+        episode_options = np.where(choices == agent.option_values.no_option, NO_OPTION, choices)
+        option_steps = np.asarray(agent.episode_option_steps, dtype=np.int64)
+        option_values: np.ndarray | None = agent.option_values.values.copy()
+        option_targets: np.ndarray | None = agent.option_set.targets
     else:
         episode_options = np.full(episodes, NO_OPTION, dtype=np.int64)
         option_steps = np.zeros(episodes, dtype=np.int64)
-        option_values = None
+        option_values = option_targets = None
     end_steps = np.asarray(recorder.end_steps, dtype=np.int64)
     successes = np.asarray(recorder.successes, dtype=bool)
     return TransferResult(
@@ -512,16 +506,41 @@ def train_on_target(
         episode_returns=np.asarray(recorder.returns, dtype=np.float64),
         episode_lengths=np.asarray(recorder.lengths, dtype=np.int64),
         episode_successes=successes,
-        episode_options=episode_options,
-        episode_option_steps=option_steps,
-        steps_to_80pct=steps_to_success_rate(end_steps, successes, window=window, rate=rate),
+        episode_options=episode_options.reshape(episodes),
+        episode_option_steps=option_steps.reshape(episodes),
+        steps_to_80pct=steps_to_success_rate(end_steps, successes, window=config.window, rate=config.rate),
         option_values=option_values,
         option_targets=option_targets,
         loss_step=np.asarray(recorder.loss_step, dtype=np.int64),
         loss=np.asarray(recorder.loss, dtype=np.float64),
         epsilon_step=np.asarray(recorder.epsilon_step, dtype=np.int64),
         epsilon=np.asarray(recorder.epsilon, dtype=np.float64),
-        num_timesteps=int(model.num_timesteps),
+        num_timesteps=int(agent.num_timesteps),
         wall_seconds=wall,
-        model=model,
+        model=agent,
     )
+
+
+def train_on_target(
+    config: TransferConfig,
+    source: TransferSource,
+    env_id: str,
+    env_kwargs: dict[str, Any] | None,
+    dqn: DQNConfig,
+    *,
+    seed: int,
+    device: str = "auto",
+    progress: bool = False,
+    callback: BaseCallback | None = None,
+) -> TransferResult:
+    """Train the DQN on a target task with one transfer method and measure steps to 80% success.
+
+    :func:`build_agent` (see it for the parameters and errors), :func:`run`, :func:`result`.
+    Same seed, same result on CPU. The global torch thread setting is left to the caller.
+
+    :param progress: show SB3's progress bar.
+    :param callback: an extra SB3 callback, called after the episode recorder at every step.
+    """
+    agent = build_agent(config, source, env_id, env_kwargs, dqn, seed=seed, device=device)
+    recorder, wall = run(agent, config, progress, callback)
+    return result(agent, config, env_id, seed, recorder, wall)
