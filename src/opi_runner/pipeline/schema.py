@@ -130,8 +130,8 @@ class TransferGroupConfig(TransferConfig):
         _one_of("transfer.method", self.method, TRANSFER_METHODS)
         try:
             self.check_settings()
-        except ValueError as error:
-            raise ConfigError(str(error).replace("TransferConfig.", "transfer.", 1)) from None
+        except ValueError as error:  # the message starts with the field's name
+            raise ConfigError(f"transfer.{error}") from None
 
     def settings(self) -> TransferConfig:
         """The algorithm's settings alone (no pair), for :func:`opi_runner.transfer.train.train_on_target`."""

@@ -66,7 +66,7 @@ class TransferConfig:
     :param stop_at_target: end training as soon as the metric is reached: Table 1 needs only
         the metric, and the rest of the budget cannot change it (the learning curve then ends
         there too).
-    :raises ValueError: a value out of range, naming the field (``TransferConfig.<field>``).
+    :raises ValueError: a value out of range; the message starts with the field's name.
     """
 
     method: str = "options"
@@ -83,22 +83,19 @@ class TransferConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ValueError(f"TransferConfig.method must be one of {', '.join(METHODS)}, got {self.method!r}")
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         self.check_settings()
 
     def check_settings(self) -> None:
         """Range checks of every field but ``method``.
 
-        :raises ValueError: naming the field, ``TransferConfig.<field> must be ...``.
+        :raises ValueError: starting with the field's name, ``<field> must be ..., got ...``.
         """
-        try:
-            _check_positive_int("steps", self.steps)
-            _check_positive_int("exploration_steps", self.exploration_steps)
-            check_value_settings(self.option_alpha, self.option_epsilon, self.option_gamma, prefix="option_")
-            if self.option_max_length is not None:
-                check_max_length(self.option_max_length, name="option_max_length")
-            _check_positive_int("window", self.window)
-            if not 0.0 < self.rate <= 1.0:
-                raise ValueError(f"rate must be in (0, 1], got {self.rate!r}")
-        except ValueError as error:
-            raise ValueError(f"TransferConfig.{error}") from None
+        _check_positive_int("steps", self.steps)
+        _check_positive_int("exploration_steps", self.exploration_steps)
+        check_value_settings(self.option_alpha, self.option_epsilon, self.option_gamma, prefix="option_")
+        if self.option_max_length is not None:
+            check_max_length(self.option_max_length, name="option_max_length")
+        _check_positive_int("window", self.window)
+        if not 0.0 < self.rate <= 1.0:
+            raise ValueError(f"rate must be in (0, 1], got {self.rate!r}")
