@@ -284,6 +284,7 @@ def test_options_from_a_real_opi_source_end_to_end(stack2_partition) -> None:
     assert result.option_values.shape == (n + 1,)
     assert len(result.episode_end_steps) == 8 and result.model._n_updates > 0
     assert set(result.episode_options) <= set(range(-1, n)) and (result.episode_options >= 0).any()
-    actors = np.asarray(result.model.step_actors)
+    # Steps of the episode still running at the budget's end belong to no episode record.
+    actors = np.asarray(result.model.step_actors)[: int(result.episode_end_steps[-1])]
     assert (actors >= 0).sum() == result.episode_option_steps.sum()
     assert result.steps_to_80pct == steps_to_success_rate(result.episode_end_steps, result.episode_successes)
