@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 
 from opi_runner.pipeline import schema
 from opi_runner.pipeline.paths import project_root
-from opi_runner.pipeline.schema import TRANSFER_METHODS, ConfigError, RunConfig
+from opi_runner.pipeline.schema import ConfigError, RunConfig
 
 # Tracking stores MLflow opens by URI scheme ("" is a plain path: a file store).
 _TRACKING_SCHEMES = ("sqlite", "file", "", "http", "https", "postgresql", "mysql", "mssql", "databricks")
@@ -131,11 +131,6 @@ def preflight(cfg: RunConfig) -> list[str]:
         check_tracking(cfg.tracking)
     _writable_dir("cache_dir", cfg.cache_dir, Path(cfg.cache_dir))
     check_device(cfg.device)
-    # Until TransferConfig checks itself (the transfer settings' own dataclass).
-    if cfg.transfer.method not in TRANSFER_METHODS:
-        raise ConfigError(
-            f"transfer.method={cfg.transfer.method!r} is not allowed; it must be one of {', '.join(TRANSFER_METHODS)}"
-        )
     check_env(cfg.env)
     if cfg.transfer.method != "none" and "transfer" in cfg.stages:
         if cfg.transfer.target_env is None:
