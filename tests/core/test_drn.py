@@ -308,7 +308,7 @@ def test_fit_calibrates_on_the_validation_split_and_predictions_apply_the_temper
     states, actions, labels = square_world(48, seed=8)
     clf = small_classifier(steps=6, batch_size=16, eval_every=3, learning_rate=0.05)
     metrics = clf.fit(states, actions, labels, 3, seed=0)
-    _, val = stratified_split(labels, clf.val_fraction, seed=0)
+    _, val = stratified_split(labels, clf.settings.val_fraction, seed=0)
     logits = network_logits(clf, states, actions)
     temperature, before, after = fit_temperature(logits[val], labels[val])
     assert clf.temperature_ == pytest.approx(temperature, rel=1e-3) and abs(clf.temperature_ - 1.0) > 0.05

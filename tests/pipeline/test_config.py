@@ -103,7 +103,7 @@ def test_every_algorithm_setting_is_in_its_yaml(config: type, files: list[str]) 
 NUMERIC = [
     key
     for key in schema.setting_keys()
-    if not key.startswith("transfer.")  # the transfer settings check themselves in their own change
+    if not key.startswith("transfer.target_env.")  # None unless a pair is chosen
     and isinstance(OmegaConf.select(OmegaConf.structured(RunConfig), key), (int, float))
     and not isinstance(OmegaConf.select(OmegaConf.structured(RunConfig), key), bool)
 ]
