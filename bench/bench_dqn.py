@@ -1,47 +1,56 @@
-"""DQN collection throughput: env steps/s with training, next to the bare SB3 train-step rate (SPEC 8).
+"""DQN update and step throughput, this tree against a baseline commit in the same run (SPEC 8).
 
-Usage: ``python bench/bench_dqn.py [--steps N] [--train-steps N] [--only NAME]``
+Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N]``
 
-For each scale, ``collect_with_dqn`` runs ``learning_starts + steps`` env steps of 2-puck
-stacking (so ``steps`` of them with one gradient step each, the paper's setting), then, on the
-filled replay buffer, ``model.train(gradient_steps=N, batch_size=32)`` is timed alone, and so
-is greedy action selection for one state. Scales:
+For each scale and each of ``--rounds`` rounds, a fresh subprocess per implementation (the
+baseline commit's ``src/``, extracted with ``git archive``, then this tree's), alternating, so
+that the load of a shared machine falls on both alike. Each subprocess runs
+``collect_with_dqn`` on 2-puck stacking to fill the replay buffer, then times
 
+* **update**: ``model.train(gradient_steps=N, batch_size=32)``, one DQN update each (online and
+  target pass, backward, clipping, optimizer, replay sampling);
+* **step**: ``model.learn(N)`` continued, one env step with action selection and one update
+  each (the paper's setting, what a transfer trial does per step).
+
+The table gives medians over rounds, by wall clock and by process CPU time (on a busy machine
+the CPU figure is the one to compare), the speed-up of this tree over the baseline, and the load
+average before and after. Scales:
+
+* 56x56 with the slim network of ``scale=small`` (``conf/scale/small.yaml``), the default;
 * 112x112, the paper's network (paper scale);
-* 56x56 with the finer network (second conv stride 1, 14x14 maps), the size at which every
-  puck stays reachable;
-* 56x56 with the slim network of ``scale=small`` (the finer network's output stride with fewer
-  and smaller filters, ``conf/scale/small.yaml``);
+* 56x56 with the finer network (second conv stride 1, 14x14 maps);
 * 56x56 with the paper's network, for comparison (cheap, but leaves pucks unreachable).
 
 torch runs on one thread (``torch.set_num_threads(1)``): on a shared 2-core machine more threads
-make a training step much slower (SPEC 8). Rates are given by wall clock and by process CPU time;
-on a busy machine the CPU figure is the one to compare. The whole run takes about two minutes on
-an idle 2-core CPU.
+make a training step much slower (SPEC 8).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
+from io import BytesIO
 from pathlib import Path
 
-import torch as th
-from omegaconf import OmegaConf
-
-from opi_runner.dqn import DQNConfig, collect_with_dqn
-
-SMALL_SCALE = Path(__file__).resolve().parents[1] / "conf" / "scale" / "small.yaml"
-SLIM_LAYERS = tuple(tuple(layer) for layer in OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers)
-# (name, env kwargs, DQNConfig overrides)
-SCALES = (
-    ("112x112 paper net", {"num_cells": 4, "cell_size": 28}, {"second_stride": 2}),
-    ("56x56 finer net", {"num_cells": 4, "cell_size": 14}, {"second_stride": 1}),
-    ("56x56 slim net", {"num_cells": 4, "cell_size": 14}, {"conv_layers": SLIM_LAYERS}),
-    ("56x56 paper net", {"num_cells": 4, "cell_size": 14}, {"second_stride": 2}),
-)
+ROOT = Path(__file__).resolve().parents[1]
+#: The last commit before the faster FCN Q-network (channels_last, matrix upsampling, 1x1 as linear).
+BASELINE = "3f828ea"
+SMALL_SCALE = ROOT / "conf" / "scale" / "small.yaml"
+# name -> (env kwargs, DQNConfig overrides); the slim layers are read from the config file.
+SCALES: dict[str, tuple[dict, dict]] = {
+    "56x56 slim net": ({"num_cells": 4, "cell_size": 14}, {"conv_layers": "small"}),
+    "112x112 paper net": ({"num_cells": 4, "cell_size": 28}, {"second_stride": 2}),
+    "56x56 finer net": ({"num_cells": 4, "cell_size": 14}, {"second_stride": 1}),
+    "56x56 paper net": ({"num_cells": 4, "cell_size": 14}, {"second_stride": 2}),
+}
 
 
 def _timed(fn) -> tuple[float, float]:
@@ -51,42 +60,94 @@ def _timed(fn) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=100, help="env steps with training per scale")
-    parser.add_argument("--train-steps", type=int, default=20, help="bare gradient steps timed per scale")
-    parser.add_argument("--only", default="", help="run only the scales whose name contains this text")
-    args = parser.parse_args()
+def worker(name: str, updates: int, steps: int) -> dict[str, float]:
+    """One measurement with whatever ``opi_runner`` is importable; milliseconds per update/step."""
+    import torch as th
+    from omegaconf import OmegaConf
+
+    from opi_runner.dqn import DQNConfig, collect_with_dqn
 
     th.set_num_threads(1)
+    env_kwargs, network = SCALES[name]
+    if network.get("conv_layers") == "small":
+        layers = OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers
+        network = {"conv_layers": tuple(tuple(layer) for layer in layers)}
+    config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam", **network)
+    _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device="cpu")
+    model.train(gradient_steps=5, batch_size=32)  # warm-up: oneDNN builds its kernels
+    update_wall, update_cpu = _timed(lambda: model.train(gradient_steps=updates, batch_size=32))
+    step_wall, step_cpu = _timed(lambda: model.learn(steps, reset_num_timesteps=False, log_interval=None))
+    return {
+        "update_ms": 1e3 * update_wall / updates,
+        "update_cpu_ms": 1e3 * update_cpu / updates,
+        "step_ms": 1e3 * step_wall / steps,
+        "step_cpu_ms": 1e3 * step_cpu / steps,
+    }
+
+
+def extract_baseline(rev: str, into: Path) -> Path:
+    """``src/`` of commit ``rev`` under ``into``; returns the ``src`` folder."""
+    archive = subprocess.run(["git", "archive", rev, "src"], cwd=ROOT, capture_output=True, check=True).stdout
+    with tarfile.open(fileobj=BytesIO(archive)) as tar:
+        tar.extractall(into, filter="data")
+    return into / "src"
+
+
+def run_worker(src: Path, name: str, updates: int, steps: int) -> dict[str, float]:
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1")
+    command = [sys.executable, __file__, "--worker", name, "--updates", str(updates), "--steps", str(steps)]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with (default %(default)s)")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating baseline/current subprocesses per scale")
+    parser.add_argument("--updates", type=int, default=100, help="updates timed per subprocess")
+    parser.add_argument("--steps", type=int, default=60, help="env steps (one update each) timed per subprocess")
+    parser.add_argument("--only", default="slim", help="scales whose name contains this text ('' for all)")
+    parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args.worker, args.updates, args.steps)))
+        return
+
+    import torch as th
+
+    names = [name for name in SCALES if args.only in name]
+    if not names:
+        parser.error(f"--only {args.only!r} matches no scale; scales: {', '.join(SCALES)}")
+    load_before = os.getloadavg()
     print(
-        f"torch {th.__version__}, {th.get_num_threads()} thread, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
+        f"torch {th.__version__}, 1 thread, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"load average {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f}; baseline {args.baseline}, "
+        f"{args.rounds} alternating rounds of {args.updates} updates and {args.steps} steps"
     )
-    header = f"{'scale':<20} {'collect steps/s':>16} {'(cpu)':>8} {'train step ms':>14} {'(cpu)':>8}"
-    print(f"{header} {'act ms':>8} {'(cpu)':>8}")
-    for name, env_kwargs, network in (scale for scale in SCALES if args.only in scale[0]):
-        config = DQNConfig(total_steps=60 + args.steps, optimizer="adam", **network)
-        result = {}
-
-        def collect() -> None:
-            result["out"] = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device="cpu")
-
-        wall, cpu = _timed(collect)
-        _, model, metrics = result["out"]
-        steps = metrics["num_timesteps"]
-        train_wall, train_cpu = _timed(lambda: model.train(gradient_steps=args.train_steps, batch_size=32))
-        obs = model.replay_buffer.sample(1).observations
-        obs = {k: v.cpu().numpy().reshape(model.observation_space[k].shape or ()) for k, v in obs.items()}
-        reps = 50
-        act_wall, act_cpu = _timed(lambda: [model.predict(obs, deterministic=True) for _ in range(reps)])
-        print(
-            f"{name:<20} {steps / wall:>16.1f} {steps / cpu:>8.1f} {1e3 * train_wall / args.train_steps:>14.1f} "
-            f"{1e3 * train_cpu / args.train_steps:>8.1f} {1e3 * act_wall / reps:>8.2f} {1e3 * act_cpu / reps:>8.2f}"
-        )
-    print("collect: env steps/s over learning_starts (60 random steps) + --steps steps with one update each;")
-    print("train step: DQN.train on a batch of 32 (online + target pass, backward, optimizer); act: greedy predict().")
-    print(f"load average at the end {os.getloadavg()[0]:.1f}")
+    head = f"{'scale':<18} {'':<9} {'update ms':>9} {'(cpu)':>7} {'updates/s':>9} {'step ms':>8} {'(cpu)':>7} {'steps/s':>8}"
+    print(head)
+    with tempfile.TemporaryDirectory() as tmp:
+        sources = {"baseline": extract_baseline(args.baseline, Path(tmp)), "current": ROOT / "src"}
+        for name in names:
+            runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in sources}
+            for _ in range(args.rounds):
+                for kind, src in sources.items():
+                    runs[kind].append(run_worker(src, name, args.updates, args.steps))
+            medians = {kind: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for kind, rs in runs.items()}
+            for kind, m in medians.items():
+                print(
+                    f"{name:<18} {kind:<9} {m['update_ms']:>9.2f} {m['update_cpu_ms']:>7.2f} "
+                    f"{1e3 / m['update_ms']:>9.1f} {m['step_ms']:>8.2f} {m['step_cpu_ms']:>7.2f} {1e3 / m['step_ms']:>8.1f}"
+                )
+            old, new = medians["baseline"], medians["current"]
+            print(
+                f"{name:<18} {'speed-up':<9} {old['update_ms'] / new['update_ms']:>9.2f} "
+                f"{old['update_cpu_ms'] / new['update_cpu_ms']:>7.2f} {'':>9} {old['step_ms'] / new['step_ms']:>8.2f} "
+                f"{old['step_cpu_ms'] / new['step_cpu_ms']:>7.2f}"
+            )
+    load_after = os.getloadavg()
+    print("update: DQN.train on a batch of 32; step: DQN.learn, act + env step + one update; medians over rounds.")
+    print(f"load average at the end {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
 
 
 if __name__ == "__main__":

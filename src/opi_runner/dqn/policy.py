@@ -26,54 +26,49 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
-ConvLayers = tuple[tuple[int, int, int], ...]
+from opi_runner.dqn.layers import PAPER_CONV_LAYERS, ConvLayers, conv_layers_with_output_stride, validate_conv_layers
 
-#: (filters, kernel size, stride) of the paper's network; total stride 8 (14x14 maps at 112x112).
-PAPER_CONV_LAYERS: ConvLayers = ((32, 8, 4), (64, 8, 2), (64, 3, 1), (32, 1, 1), (2, 1, 1))
+__all__ = [
+    "PAPER_CONV_LAYERS",
+    "ConvLayers",
+    "FCNDQNPolicy",
+    "FCNQNetwork",
+    "FCNQValues",
+    "bilinear_matrix",
+    "conv_layers_with_output_stride",
+    "pucks_hit",
+    "reachable_action_mask",
+    "validate_conv_layers",
+]
 
-_OUTPUT_STRIDES = (1, 2, 4, 8)
+
+def _same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow "same" padding (before, after) of one axis: output ``ceil(size / stride)``,
+    the extra pixel of an odd total after."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
 
 
-def conv_layers_with_output_stride(output_stride: int) -> ConvLayers:
-    """The paper's layers with the first two strides changed to give a finer output map.
+def _channels_last_safe(channels: Sequence[int]) -> bool:
+    """Whether oneDNN convolutions with these channel counts may run in channels_last.
 
-    :param output_stride: image pixels per Q-map cell: 8 is the paper's network, 4 sets the
-        second convolution's stride to 1 (14x14 maps at 56x56, SPEC 8), 2 and 1 also reduce
-        the first convolution's stride.
-    :return: layer settings for :class:`FCNQNetwork`.
+    torch 2.13's oneDNN backward segfaults on AVX-512 CPUs when a channels_last convolution
+    has 2-15 channels (the DRN's finding, :func:`opi_runner.classifiers.drn.memory_format_for`);
+    a single-channel input and >= 16 channels are the measured-safe cases.
     """
-    strides = {8: (4, 2), 4: (4, 1), 2: (2, 1), 1: (1, 1)}
-    if output_stride not in strides:
-        raise ValueError(f"output_stride must be one of {_OUTPUT_STRIDES}, got {output_stride!r}")
-    first, second = strides[output_stride]
-    (f1, k1, _), (f2, k2, _), *rest = PAPER_CONV_LAYERS
-    return ((f1, k1, first), (f2, k2, second), *rest)
-
-
-def validate_conv_layers(conv_layers: Sequence[Sequence[int]]) -> ConvLayers:
-    """``conv_layers`` as a tuple of ``(filters, kernel, stride)`` int triples.
-
-    :raises ValueError: a layer that is not three values >= 1, or a last layer without the two
-        filters of the two Q-maps.
-    """
-    layers = tuple(tuple(int(v) for v in layer) for layer in conv_layers)
-    if len(layers) < 1 or any(len(layer) != 3 or min(layer) < 1 for layer in layers):
-        raise ValueError(
-            "conv_layers must be a non-empty sequence of (filters, kernel, stride) with every "
-            f"value >= 1, got {conv_layers!r}"
-        )
-    if layers[-1][0] != 2:
-        raise ValueError(
-            f"conv_layers: the last layer must have 2 filters (one Q-map per hand state), got {layers[-1]!r}"
-        )
-    return layers
+    return all(c == 1 or c >= 16 for c in channels)
 
 
 class _SameConv2d(nn.Module):
     """Convolution with TensorFlow "same" padding (output = ceil(input / stride)).
 
     PyTorch's ``padding="same"`` refuses strides above 1, and the paper's network pads the
-    TensorFlow way (the extra pixel of an odd padding goes to the bottom/right).
+    TensorFlow way (the extra pixel of an odd padding goes to the bottom/right). The
+    symmetric part of the padding is the convolution's own (no padded copy of the input); only
+    an odd total pads the extra row and column first. A 1x1 stride-1 convolution is a matrix
+    product over channels (``F.linear``), several times faster than oneDNN's backward for it
+    and free of oneDNN's small-channel limits (:func:`_channels_last_safe`).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int) -> None:
@@ -82,24 +77,50 @@ class _SameConv2d(nn.Module):
         self.stride = stride
         self.conv = nn.Conv2d(in_channels, out_channels, kernel, stride=stride)
 
-    def _padding(self, size: int) -> tuple[int, int]:
-        out = -(-size // self.stride)
-        total = max((out - 1) * self.stride + self.kernel - size, 0)
-        return total // 2, total - total // 2
+    @property
+    def pointwise(self) -> bool:
+        """A 1x1 stride-1 convolution, computed as ``F.linear`` over the channels."""
+        return self.kernel == 1 and self.stride == 1
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        top, bottom = self._padding(x.shape[-2])
-        left, right = self._padding(x.shape[-1])
-        return self.conv(F.pad(x, (left, right, top, bottom)))
+        weight, bias = self.conv.weight, self.conv.bias
+        if self.pointwise:
+            # (B, C, H, W) -> (B, H, W, C): a view of a channels_last tensor; the result
+            # permuted back is channels_last again.
+            return F.linear(x.permute(0, 2, 3, 1), weight.flatten(1), bias).permute(0, 3, 1, 2)
+        top, bottom = _same_padding(x.shape[-2], self.kernel, self.stride)
+        left, right = _same_padding(x.shape[-1], self.kernel, self.stride)
+        if bottom > top or right > left:
+            x = F.pad(x, (0, right - left, 0, bottom - top))
+        return F.conv2d(x, weight, bias, stride=self.stride, padding=(top, left))
+
+
+def bilinear_matrix(in_size: int, out_size: int, dtype: th.dtype = th.float32) -> th.Tensor:
+    """``(out_size, in_size)`` weights of 1-D bilinear upsampling (``align_corners=False``).
+
+    Read off ``F.interpolate`` itself, so that ``W_y @ m @ W_x.T`` is its 2-D bilinear
+    upsampling of a map ``m`` (which is separable) up to float rounding.
+    """
+    basis = th.eye(in_size, dtype=th.float64).reshape(in_size, 1, in_size, 1)
+    columns = F.interpolate(basis, size=(out_size, 1), mode="bilinear", align_corners=False)
+    return columns.reshape(in_size, out_size).T.to(dtype).contiguous()
 
 
 class FCNQNetwork(nn.Module):
     """Fully convolutional Q-network: depth image + hand state -> one Q-value per pixel.
 
+    Speed (one CPU thread, ``bench/bench_dqn.py``): convolutions run in channels_last where
+    oneDNN is safe in it (:func:`_channels_last_safe`), 1x1 layers as matrix products, and the
+    bilinear upsampling is two small matrix products (:func:`bilinear_matrix`) instead of
+    ``F.interpolate``, whose forward and backward took a quarter of an update. The maths is
+    the paper's network; results agree with the plain layers to float rounding.
+
     :param image_size: side ``S`` of the square input image; the output has ``S*S`` values.
     :param conv_layers: (filters, kernel size, stride) per layer; ReLU follows every layer but
         the last, which must have 2 filters (Q-map for hand empty, hand full).
     :param in_channels: channels of the input image (1 for the pucks world depth image).
+    :param memory_format: ``None`` picks channels_last where it is safe; ``th.contiguous_format``
+        forces the plain layout (tests compare the two).
     """
 
     def __init__(
@@ -107,6 +128,7 @@ class FCNQNetwork(nn.Module):
         image_size: int,
         conv_layers: Sequence[Sequence[int]] = PAPER_CONV_LAYERS,
         in_channels: int = 1,
+        memory_format: th.memory_format | None = None,
     ) -> None:
         super().__init__()
         if int(image_size) < 1:
@@ -118,12 +140,25 @@ class FCNQNetwork(nn.Module):
         self.conv_layers = validate_conv_layers(conv_layers)
         layers: list[nn.Module] = []
         channels = self.in_channels
+        onednn_channels: list[int] = []
         for index, (filters, kernel, stride) in enumerate(self.conv_layers):
-            layers.append(_SameConv2d(channels, filters, kernel, stride))
+            conv = _SameConv2d(channels, filters, kernel, stride)
+            if not conv.pointwise:
+                onednn_channels += [channels, filters]
+            layers.append(conv)
             if index < len(self.conv_layers) - 1:
                 layers.append(nn.ReLU())
             channels = filters
         self.body = nn.Sequential(*layers)
+        if memory_format is None:
+            memory_format = th.channels_last if _channels_last_safe(onednn_channels) else th.contiguous_format
+        self.memory_format = memory_format
+        # oneDNN picks a convolution's layout from its input and weights: both must be set.
+        self.to(memory_format=memory_format)
+        # Not in the state dict: saved models and SB3's target copies stay as they were.
+        upsample_y = bilinear_matrix(self.map_size, self.image_size)
+        self.register_buffer("_upsample_y", upsample_y, persistent=False)
+        self.register_buffer("_upsample_x", upsample_y.T.contiguous(), persistent=False)
 
     @property
     def map_size(self) -> int:
@@ -135,11 +170,16 @@ class FCNQNetwork(nn.Module):
 
     def coarse_maps(self, image: th.Tensor) -> th.Tensor:
         """The two coarse Q-maps, shape ``(batch, 2, map_size, map_size)``."""
-        return self.body(image)
+        return self.body(image.contiguous(memory_format=self.memory_format))
 
     def upsample(self, maps: th.Tensor) -> th.Tensor:
-        """Bilinear upsampling of ``(batch, k, h, w)`` maps to ``(batch, k, S, S)``."""
-        return F.interpolate(maps, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
+        """Bilinear upsampling (``align_corners=False``) of ``(batch, k, h, w)`` maps to
+        ``(batch, k, S, S)``, as ``W_y @ maps @ W_x.T``."""
+        w_y, w_x = self._upsample_y, self._upsample_x
+        if maps.dtype != w_y.dtype:  # e.g. float64 maps of reachable_action_mask
+            w_y = bilinear_matrix(self.map_size, self.image_size, maps.dtype).to(maps.device)
+            w_x = w_y.T
+        return w_y @ maps @ w_x
 
     def forward(self, image: th.Tensor, hand: th.Tensor) -> th.Tensor:
         """Q-values of every pixel action.
@@ -213,9 +253,11 @@ class FCNQValues(BasePolicy):
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
         """Q-values ``(batch, S*S)`` of a batch of SB3 observations."""
-        processed = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
-        image = processed["image"]
-        return self.fcn(image, _hand_index(processed["hand"], image.shape[0]))
+        assert isinstance(obs, dict)
+        image_space = self.observation_space["image"]  # type: ignore[index]
+        image = preprocess_obs(obs["image"], image_space, normalize_images=self.normalize_images)
+        # The hand index as it is (SB3's one-hot encoding of it is undone at once anyway).
+        return self.fcn(image, _hand_index(obs["hand"], image.shape[0]))
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         q_values = self(observation)
@@ -262,6 +304,9 @@ class FCNDQNPolicy(DQNPolicy):
         _check_spaces(observation_space, action_space)
         # Set before DQNPolicy.__init__, which builds the networks through make_q_net().
         self.conv_layers = validate_conv_layers(conv_layers)
+        if optimizer_class in (th.optim.Adam, th.optim.SGD):
+            # One multi-tensor step instead of one per parameter: the same update, cheaper.
+            optimizer_kwargs = {"foreach": True, **(optimizer_kwargs or {})}
         super().__init__(
             observation_space,
             action_space,

@@ -202,7 +202,7 @@ def validate(cfg: RunConfig) -> None:
     _at_least("collect.dqn.n_envs", d.n_envs, 1)
     _one_of("collect.dqn.second_stride", str(d.second_stride), ("1", "2"))
     if d.conv_layers is not None:
-        from opi_runner.dqn.policy import validate_conv_layers
+        from opi_runner.dqn.layers import validate_conv_layers
 
         try:
             validate_conv_layers(d.conv_layers)
