@@ -272,6 +272,10 @@ class FCNQValues(BasePolicy):
         return data
 
 
+#: Optimizers that :class:`FCNDQNPolicy` runs with ``foreach=True`` unless told otherwise.
+_FOREACH_OPTIMIZERS: tuple[type[th.optim.Optimizer], ...] = (th.optim.Adam, th.optim.SGD)
+
+
 class FCNDQNPolicy(DQNPolicy):
     """DQN policy whose online and target networks are :class:`FCNQValues`.
 
@@ -304,7 +308,7 @@ class FCNDQNPolicy(DQNPolicy):
         _check_spaces(observation_space, action_space)
         # Set before DQNPolicy.__init__, which builds the networks through make_q_net().
         self.conv_layers = validate_conv_layers(conv_layers)
-        if optimizer_class in (th.optim.Adam, th.optim.SGD):
+        if optimizer_class in _FOREACH_OPTIMIZERS:
             # One multi-tensor step instead of one per parameter: the same update, cheaper.
             optimizer_kwargs = {"foreach": True, **(optimizer_kwargs or {})}
         super().__init__(
