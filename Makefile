@@ -51,6 +51,7 @@ bench: install
 	$(PY) bench/bench_opi.py
 	$(PY) bench/bench_drn.py
 	$(PY) bench/bench_dqn.py
+	$(PY) bench/bench_startup.py --baseline 3f828ea
 	$(PY) -m opi_runner.pipeline.fig3 --scale paper --out .cache/bench-fig3
 
 ui: install
