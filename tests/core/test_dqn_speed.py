@@ -2,7 +2,7 @@
 
 The reference is the network as it was before: TensorFlow "same" padding by ``F.pad``, plain
 (contiguous) convolutions, ReLU, bilinear ``F.interpolate`` of the selected map, and optimizers
-without ``foreach``. It runs on the same parameters.
+unfused. It runs on the same parameters.
 """
 
 from __future__ import annotations
@@ -107,12 +107,13 @@ def test_first_200_losses_match_the_reference_update(monkeypatch):
     """Same seed, same config: the DQN's first 200 losses agree with the update before issue 12."""
     config = DQNConfig(total_steps=260, learning_starts=60, optimizer="adam", conv_layers=SLIM)
     kwargs = dict(seed=4, last_n=260, device="cpu")
-    store, _, metrics = collect_with_dqn(SMALL_ID, SMALL, config, **kwargs)
+    store, model, metrics = collect_with_dqn(SMALL_ID, SMALL, config, **kwargs)
+    assert model.policy.optimizer.defaults["fused"] is True
     with monkeypatch.context() as patch:
         patch.setattr(FCNQNetwork, "forward", reference_forward)
         patch.setattr(policy_module, "_FOREACH_OPTIMIZERS", ())
         ref_store, ref_model, ref_metrics = collect_with_dqn(SMALL_ID, SMALL, config, **kwargs)
-    assert "foreach" not in ref_model.policy.optimizer_kwargs
+    assert "fused" not in ref_model.policy.optimizer_kwargs
     assert len(metrics["loss"]) == len(ref_metrics["loss"]) == 200
     np.testing.assert_array_equal(store.actions, ref_store.actions)
     np.testing.assert_allclose(metrics["loss"], ref_metrics["loss"], rtol=1e-5, atol=1e-8)

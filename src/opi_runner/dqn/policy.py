@@ -272,7 +272,7 @@ class FCNQValues(BasePolicy):
         return data
 
 
-#: Optimizers that :class:`FCNDQNPolicy` runs with ``foreach=True`` unless told otherwise.
+#: Optimizers that :class:`FCNDQNPolicy` runs with ``fused=True`` unless told otherwise.
 _FOREACH_OPTIMIZERS: tuple[type[th.optim.Optimizer], ...] = (th.optim.Adam, th.optim.SGD)
 
 
@@ -309,8 +309,8 @@ class FCNDQNPolicy(DQNPolicy):
         # Set before DQNPolicy.__init__, which builds the networks through make_q_net().
         self.conv_layers = validate_conv_layers(conv_layers)
         if optimizer_class in _FOREACH_OPTIMIZERS:
-            # One multi-tensor step instead of one per parameter: the same update, cheaper.
-            optimizer_kwargs = {"foreach": True, **(optimizer_kwargs or {})}
+            # One fused kernel for all parameters instead of a few ops per parameter: the same update.
+            optimizer_kwargs = {"fused": True, **(optimizer_kwargs or {})}
         super().__init__(
             observation_space,
             action_space,
