@@ -39,6 +39,15 @@ def reference_forward(net: FCNQNetwork, image: th.Tensor, hand: th.Tensor) -> th
     return F.interpolate(selected, size=(size, size), mode="bilinear", align_corners=False).flatten(start_dim=1)
 
 
+@pytest.mark.parametrize(
+    ("size", "kernel", "stride", "padding"),
+    [(56, 8, 4, (2, 2)), (28, 8, 2, (3, 3)), (30, 4, 1, (1, 2)), (14, 3, 1, (1, 1)), (13, 1, 1, (0, 0))],
+)
+def test_same_padding_is_tensorflows(size, kernel, stride, padding):
+    # (30, 4, 1) is ODD_PADDING's first layer: the extra pixel goes after (bottom/right).
+    assert _same_padding(size, kernel, stride) == padding
+
+
 @pytest.mark.parametrize(("image", "maps"), [(56, 14), (112, 14), (56, 7), (100, 13), (32, 8)])
 @pytest.mark.parametrize("dtype", [th.float32, th.float64])
 def test_matrix_upsampling_is_bilinear_interpolation(image, maps, dtype):
@@ -54,18 +63,16 @@ def test_matrix_upsampling_is_bilinear_interpolation(image, maps, dtype):
     ("size", "layers", "memory_format"),
     [
         (56, SLIM, th.channels_last),
+        (56, SLIM, th.contiguous_format),
         (56, conv_layers_with_output_stride(4), th.channels_last),
         (64, PAPER_CONV_LAYERS, th.channels_last),
-        (30, ODD_PADDING, th.contiguous_format),  # 16 channels but 2x2 convs: still safe, see below
+        (30, ODD_PADDING, th.channels_last),
+        (30, ODD_PADDING, th.contiguous_format),
     ],
 )
 def test_network_values_and_gradients_match_the_reference(size, layers, memory_format):
     th.manual_seed(0)
-    net = FCNQNetwork(size, layers)
-    if layers is ODD_PADDING:  # exercise the asymmetric padding in both layouts
-        net = FCNQNetwork(size, layers, memory_format=memory_format)
-    else:
-        assert net.memory_format is memory_format
+    net = FCNQNetwork(size, layers, memory_format=memory_format)
     image, hand = th.rand(5, 1, size, size), th.tensor([0, 1, 1, 0, 1])
     actions = th.randint(0, size * size, (5, 1))
     grads = []

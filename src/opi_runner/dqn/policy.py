@@ -112,7 +112,7 @@ class FCNQNetwork(nn.Module):
     Speed (one CPU thread, ``bench/bench_dqn.py``): convolutions run in channels_last where
     oneDNN is safe in it (:func:`_channels_last_safe`), 1x1 layers as matrix products, and the
     bilinear upsampling is two small matrix products (:func:`bilinear_matrix`) instead of
-    ``F.interpolate``, whose forward and backward took a quarter of an update. The maths is
+    ``F.interpolate``, whose forward and backward took a tenth of an update. The maths is
     the paper's network; results agree with the plain layers to float rounding.
 
     :param image_size: side ``S`` of the square input image; the output has ``S*S`` values.
