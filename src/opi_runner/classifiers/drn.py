@@ -27,6 +27,7 @@ from sklearn.model_selection import train_test_split
 from torch import nn
 
 from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.memory_format import memory_format_for_channels
 from opi_runner.spaces_util import Observations
 
 __all__ = [
@@ -512,14 +513,10 @@ class DRNBlockClassifier(StateActionClassifier):
         return out
 
 
-def memory_format_for(filters: int) -> torch.memory_format:
-    """The memory format the DRN trains and predicts in, for a filter cap ``filters``.
-
-    channels_last is 1.3-2x faster per CPU train step (``bench/bench_drn.py --formats``), but
-    torch 2.13's oneDNN backward segfaults on AVX-512 CPUs when a convolution has 2-15 channels
-    in channels_last; with ``filters >= 16`` every layer has >= 16, the measured-safe case.
-    """
-    return torch.channels_last if filters >= 16 else torch.contiguous_format
+def memory_format_for(filters: int, in_channels: int = 1) -> torch.memory_format:
+    """The memory format the DRN trains and predicts in (see :mod:`opi_runner.memory_format`):
+    channels_last for ``filters >= 16``, where every layer has >= 16 channels."""
+    return memory_format_for_channels((in_channels, min(16, filters), filters))
 
 
 def _balanced_accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> float:

@@ -27,6 +27,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
 from opi_runner.dqn.layers import PAPER_CONV_LAYERS, ConvLayers, conv_layers_with_output_stride, validate_conv_layers
+from opi_runner.memory_format import memory_format_for_channels
 
 __all__ = [
     "PAPER_CONV_LAYERS",
@@ -50,16 +51,6 @@ def _same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
-def _channels_last_safe(channels: Sequence[int]) -> bool:
-    """Whether oneDNN convolutions with these channel counts may run in channels_last.
-
-    torch 2.13's oneDNN backward segfaults on AVX-512 CPUs when a channels_last convolution
-    has 2-15 channels (the DRN's finding, :func:`opi_runner.classifiers.drn.memory_format_for`);
-    a single-channel input and >= 16 channels are the measured-safe cases.
-    """
-    return all(c == 1 or c >= 16 for c in channels)
-
-
 class _SameConv2d(nn.Module):
     """Convolution with TensorFlow "same" padding (output = ceil(input / stride)).
 
@@ -68,7 +59,7 @@ class _SameConv2d(nn.Module):
     symmetric part of the padding is the convolution's own (no padded copy of the input); only
     an odd total pads the extra row and column first. A 1x1 stride-1 convolution is a matrix
     product over channels (``F.linear``), several times faster than oneDNN's backward for it
-    and free of oneDNN's small-channel limits (:func:`_channels_last_safe`).
+    and free of oneDNN's small-channel limits (:func:`opi_runner.memory_format.channels_last_safe`).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int) -> None:
@@ -110,7 +101,7 @@ class FCNQNetwork(nn.Module):
     """Fully convolutional Q-network: depth image + hand state -> one Q-value per pixel.
 
     Speed (one CPU thread, ``bench/bench_dqn.py``): convolutions run in channels_last where
-    oneDNN is safe in it (:func:`_channels_last_safe`), 1x1 layers as matrix products, and the
+    oneDNN is safe in it (:func:`opi_runner.memory_format.channels_last_safe`), 1x1 layers as matrix products, and the
     bilinear upsampling is two small matrix products (:func:`bilinear_matrix`) instead of
     ``F.interpolate``, whose forward and backward took a tenth of an update. The maths is
     the paper's network; results agree with the plain layers to float rounding.
@@ -151,7 +142,7 @@ class FCNQNetwork(nn.Module):
             channels = filters
         self.body = nn.Sequential(*layers)
         if memory_format is None:
-            memory_format = th.channels_last if _channels_last_safe(onednn_channels) else th.contiguous_format
+            memory_format = memory_format_for_channels(onednn_channels)
         self.memory_format = memory_format
         # oneDNN picks a convolution's layout from its input and weights: both must be set.
         self.to(memory_format=memory_format)
