@@ -1,9 +1,11 @@
 """The paper's fully convolutional DQN (Section 5.1) on stable-baselines3, and the DQN collector.
 
-:mod:`opi_runner.dqn.config` holds its settings (no torch: a config is validated without it),
-:mod:`opi_runner.dqn.policy` the Q-network and its SB3 policy,
-:mod:`opi_runner.dqn.collect` trains it and returns the OPI dataset (SPEC 2).
-The torch modules are imported on first attribute access (PEP 562).
+:mod:`opi_runner.dqn.config` holds its settings and :mod:`opi_runner.dqn.layers` the network's
+layer settings (no torch: config validation uses them), :mod:`opi_runner.dqn.policy` the
+Q-network and its SB3 policy, :mod:`opi_runner.dqn.collect` trains it and returns the OPI
+dataset (SPEC 2). The last two import torch and stable-baselines3, so they are imported on
+first attribute access: a job without a network (blocks world, tabular classifiers) never
+pays for torch.
 """
 
 from __future__ import annotations
@@ -11,9 +13,10 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from opi_runner.dqn.config import PAPER_CONV_LAYERS, DQNConfig, conv_layers_with_output_stride
+from opi_runner.dqn.config import DQNConfig
+from opi_runner.dqn.layers import PAPER_CONV_LAYERS, conv_layers_with_output_stride, validate_conv_layers
 
-# name -> module holding it, imported on first access: these need torch.
+# name -> module holding it, imported on first access (PEP 562).
 _LAZY: dict[str, str] = {
     "collect_with_dqn": "opi_runner.dqn.collect",
     "make_dqn": "opi_runner.dqn.collect",
@@ -24,7 +27,7 @@ _LAZY: dict[str, str] = {
     "reachable_action_mask": "opi_runner.dqn.policy",
 }
 
-__all__ = ["PAPER_CONV_LAYERS", "DQNConfig", "conv_layers_with_output_stride", *_LAZY]
+__all__ = ["PAPER_CONV_LAYERS", "DQNConfig", "conv_layers_with_output_stride", "validate_conv_layers", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:
