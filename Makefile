@@ -9,6 +9,13 @@ SCALE ?= small
 # Extra Hydra overrides for reproduce-table1, e.g. OVERRIDES='hydra/launcher=joblib device=cuda'
 OVERRIDES ?=
 PYTEST_ARGS ?=
+# The MLflow store the reproduce-* multiruns write and the report-* targets read.
+TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
+# Where the reports write.
+OUT ?= results
+# What every reproduce-* multirun gets: the experiment <report>-<scale> in that store.
+MULTIRUN = $(PY) run.py -m tracking.uri=$(TRACKING_URI)
+REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) --out $(OUT) --tracking-uri $(TRACKING_URI)
 
 .PHONY: install run test lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
 
@@ -23,6 +30,7 @@ help:
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
 	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
 	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
+	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the MLflow store only"
 	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks_world_budget.*"
 
 install: $(STAMP)
@@ -51,27 +59,35 @@ bench: install
 	$(PY) bench/bench_opi.py
 	$(PY) bench/bench_drn.py
 	$(PY) bench/bench_dqn.py
-	$(PY) -m opi_runner.pipeline.fig3 --scale paper --out .cache/bench-fig3
+	time $(PY) run.py -m +experiment=fig3 +sweep=fig3_paper tracking.enabled=false cache_dir=$$(mktemp -d) >/dev/null
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
 
-# Table 1: 10 pairs x 3 methods x trials (10 at paper scale); resumable; a GPU job beyond smoke.
+# The grids are multirun_templates/sweep/<report>_<scale>*.yaml; a rerun skips finished jobs
+# (resume) and reuses cached stages. A failing multirun still writes the report, then fails.
+# Table 1: 10 pairs x 3 methods x trials (10 at paper scale); a GPU job beyond smoke.
 reproduce-table1: install
-	$(PY) -m opi_runner.pipeline.table1 run --scale $(SCALE) --out results $(OVERRIDES)
+	$(MULTIRUN) +sweep=table1_$(SCALE) tracking.experiment=table1-$(SCALE) $(OVERRIDES); \
+	status=$$?; $(call REPORT,table1) && exit $$status
 
 report-table1: install
-	$(PY) -m opi_runner.pipeline.table1 report --scale $(SCALE) --out results
+	$(call REPORT,table1)
 
-# Figure 5: T_a x T_c grids (small: 2-puck stacking with mixed experience; paper: 3 tasks, DQN).
+# Figure 5: T_a x T_c grids (small: the two panels on 2-puck stacking, mixed experience; paper:
+# 3 tasks, DQN experience).
 reproduce-fig5: install
-	$(PY) -m opi_runner.pipeline.fig5 run --scale $(SCALE) --out results $(OVERRIDES)
+	status=0; for t in $(basename $(notdir $(wildcard multirun_templates/sweep/fig5_$(SCALE)*.yaml))); do \
+	  $(MULTIRUN) +sweep=$$t tracking.experiment=fig5-$(SCALE) $(OVERRIDES) || status=1; done; \
+	$(call REPORT,fig5) && exit $$status
 
 report-fig5: install
-	$(PY) -m opi_runner.pipeline.fig5 report --scale $(SCALE) --out results
+	$(call REPORT,fig5)
 
+# Figure 3: 100 online runs (python run.py env=blocks_world +experiment=fig3 seed=i each).
 reproduce-fig3: install
-	$(PY) -m opi_runner.pipeline.fig3 --scale $(SCALE) --out results
+	$(MULTIRUN) +experiment=fig3 +sweep=fig3_$(SCALE) tracking.experiment=fig3-$(SCALE) $(OVERRIDES); \
+	status=$$?; $(call REPORT,fig3) && exit $$status
 
 # Blocks world: how many uniform random steps OPI needs to find the exact minimal partition.
 blocks-world-budget: install

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.envs.exact_model import ExactModel
 from opi_runner.experience import TransitionStore
 from opi_runner.opi import OPIConfig, online_partition_iteration
 from opi_runner.quotient import MemoQuotientPolicy, QuotientMDP
@@ -108,6 +109,32 @@ def run_online_abstraction(
         else:
             obs = next_obs
     return result
+
+
+def optimal_episode_lengths(model: ExactModel, max_steps: int = 10_000) -> np.ndarray:
+    """Steps an optimal policy takes from each state to the end of its episode (0 for terminal
+    states), following the first maximising action of the exact optimal values."""
+    values = model.optimal_values()
+    nxt = np.where(model.next_state >= 0, model.next_state, 0)
+    q = model.reward + np.where(model.terminal[nxt], 0.0, values[nxt])
+    greedy = nxt[np.arange(model.num_states), np.argmax(np.where(model.next_state >= 0, q, -np.inf), axis=1)]
+    lengths = np.zeros(model.num_states)
+    for _ in range(max_steps):
+        new = np.where(model.terminal, 0.0, 1.0 + np.where(model.terminal[greedy], 0.0, lengths[greedy]))
+        if np.array_equal(new, lengths):
+            break
+        lengths = new
+    return lengths
+
+
+def optimal_reward_per_step(model: ExactModel, env: gym.Env, samples: int = 20_000, seed: int = 12345) -> float:
+    """Long-run reward per time step of the optimal policy (the level Figure 3's curve can reach):
+    E[return] / E[length] over the start distribution (renewal-reward), the start states
+    sampled by resetting ``env`` ``samples`` times (the first reset seeded)."""
+    values = model.optimal_values()
+    lengths = optimal_episode_lengths(model)
+    starts = [model.state_index(env.reset(seed=seed if i == 0 else None)[0]) for i in range(samples)]
+    return float(values[starts].mean() / lengths[starts].mean())
 
 
 def _rebuild(

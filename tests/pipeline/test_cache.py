@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier
-from opi_runner.pipeline.cache import CachedFitClassifier, StageCache
+from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.pipeline.cache import StageCache
+from opi_runner.pipeline.cached_classifier import CachedFitClassifier
 
 
 class CountingTree(DecisionTreeBlockClassifier):
@@ -29,6 +31,7 @@ def test_a_fit_of_the_same_inputs_is_reused_and_predicts_the_same(tmp_path) -> N
 
     CountingTree.fits = 0
     first, metrics = fitted(labels)
+    assert isinstance(first, StateActionClassifier)  # a classifier: nothing unwraps it
     again, metrics_again = fitted(labels)
     assert CountingTree.fits == 1 and metrics_again == metrics
     assert again.inner is not first.inner  # loaded from the cache, not shared in memory

@@ -97,9 +97,10 @@ def test_multirun_templates_compose(name: str, monkeypatch) -> None:
             config_name="config", overrides=[f"+sweep={name}", "scale=smoke", *extra], return_hydra_config=True
         )
     params = cfg.hydra.sweeper.params
-    assert len(params) >= 2
+    assert len(params) >= 1
     for key in params:
-        assert OmegaConf.select(cfg, key) is not None, key  # every swept key exists in the schema
+        if not key.startswith("+"):  # `+group` adds a config group (multirun_templates/table1_pair)
+            assert OmegaConf.select(cfg, key) is not None, key  # every swept key exists in the schema
     with open_dict(cfg):
         del cfg["hydra"]
     load_config(cfg)

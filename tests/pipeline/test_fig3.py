@@ -1,30 +1,136 @@
-"""`make reproduce-fig3 SCALE=smoke`: the outputs have the right shape (not their values)."""
+"""Figure 3 as a pipeline stage: what a run logs, what the report makes of it, the optimal rate."""
 
 from __future__ import annotations
 
 import csv
+import json
+from pathlib import Path
 
-from opi_runner.pipeline import fig3
+import gymnasium as gym
+import numpy as np
+import pytest
+from fake_store import make_store
+
+import opi_runner  # noqa: F401  (registers the opi/ envs)
+from opi_runner.envs.exact_model import ExactModel
+from opi_runner.online import optimal_episode_lengths, optimal_reward_per_step
+from opi_runner.reports import fig3
 
 
-def test_fig3_smoke_outputs(tmp_path) -> None:
-    assert fig3.main(["--scale", "smoke", "--out", str(tmp_path), "--jobs", "1"]) == 0
-    spec = fig3.SCALES["smoke"]
-    curve = list(csv.DictReader(open(tmp_path / "fig3.csv")))
-    assert len(curve) == spec["total_steps"] // spec["bin_steps"]
-    assert [int(r["step"]) for r in curve] == list(range(spec["bin_steps"], spec["total_steps"] + 1, spec["bin_steps"]))
-    assert {float(r["wolfe_reward_per_step"]) for r in curve} == {fig3.WOLFE_REWARD_PER_STEP}
-    blocks = list(csv.DictReader(open(tmp_path / "fig3_blocks.csv")))
-    rebuilds = spec["total_steps"] // spec["rebuild_every"] - 1
-    assert len(blocks) == spec["runs"] * rebuilds
-    assert {(int(r["goal_position"]), int(r["goal_height"])) for r in blocks} == {
-        fig3.task_of_run(i) for i in range(spec["runs"])
+def _chain() -> ExactModel:
+    """0 -> 1 -> 2 (goal, +10) under action 0; action 1 stays (-1). Start states 0 and 1."""
+    next_state = np.array([[1, 0], [2, 1], [-1, -1]])
+    reward = np.array([[-1.0, -1.0], [10.0, -1.0], [0.0, 0.0]])
+    return ExactModel(
+        observations=np.array([[0], [1], [2]]),
+        next_state=next_state,
+        reward=reward,
+        terminal=np.array([False, False, True]),
+        start_states=np.array([0, 1]),
+    )
+
+
+class _Starts(gym.Env):
+    """Resets to state 0 or 1 alternately (so the start distribution is known)."""
+
+    observation_space = gym.spaces.Box(0, 2, (1,), np.int64)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def reset(self, *, seed=None, options=None):
+        self.count += 1
+        return np.array([(self.count + 1) % 2]), {}
+
+
+def test_optimal_rate_is_mean_return_over_mean_length() -> None:
+    model = _chain()
+    np.testing.assert_array_equal(optimal_episode_lengths(model), [2.0, 1.0, 0.0])
+    # Starts 0 (return 9, 2 steps) and 1 (return 10, 1 step) equally often: 9.5 / 1.5.
+    assert optimal_reward_per_step(model, _Starts(), samples=10) == pytest.approx(9.5 / 1.5)
+
+
+def test_blocks_world_optimal_lengths_follow_its_rewards() -> None:
+    # +100 on entering the goal and -1 for every other step: an optimal episode of L steps
+    # returns 101 - L, so the lengths the exact model's greedy policy takes must say the same.
+    from opi_runner.envs.blocks_world import blocks_world_exact_model
+
+    model = blocks_world_exact_model(1, 2)
+    live = ~model.terminal
+    np.testing.assert_array_equal(optimal_episode_lengths(model)[live], 101.0 - model.optimal_values()[live])
+
+
+def _online(run: int, curve: list[float], blocks: list[int], task=(0, 0), minimal=15, optimal=40.0):
+    width = 100
+    return {
+        "params": {"seed": run, "env.goal_position": task[0], "env.goal_height": task[1]},
+        "metrics": {"online/minimal_blocks": minimal, "online/optimal_reward_per_step": optimal},
+        "history": {
+            "online/reward_per_step": [((i + 1) * width, v) for i, v in enumerate(curve)],
+            "online/num_blocks": [((i + 1) * 200, b) for i, b in enumerate(blocks)],
+        },
     }
-    assert (tmp_path / "fig3.png").stat().st_size > 10_000
 
 
-def test_optimal_reward_per_step_is_the_renewal_rate() -> None:
-    # Goal at height 2 needs the most moves, so its optimal rate is the lowest of the tasks.
-    rates = {(p, h): fig3.optimal_reward_per_step(p, h, samples=2000) for p in (0,) for h in (0, 1, 2)}
-    assert rates[(0, 0)] > rates[(0, 1)] > rates[(0, 2)] > 0
-    assert rates[(0, 0)] <= 100.0
+def test_report_averages_the_logged_curves_over_runs(tmp_path) -> None:
+    runs = [
+        _online(1, [0.0, 2.0, 4.0], [20], task=(1, 0), minimal=17, optimal=50.0),
+        _online(0, [1.0, 1.0, 1.0], [30], optimal=40.0),
+        _online(1, [0.0, 4.0, 8.0], [21], task=(1, 0), minimal=17, optimal=50.0),  # a later run of seed 1
+        {"params": {"seed": 2}, "metrics": {}},  # the sweep's parent: no curve
+    ]
+    uri = make_store(tmp_path, "fig3-smoke", runs)
+    assert fig3.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    curve = list(csv.reader(open(tmp_path / "out" / "fig3.csv")))
+    assert curve == [
+        ["step", "mean_reward_per_step", "std", "optimal_reward_per_step", "wolfe_reward_per_step"],
+        ["100", "0.5000", "0.5000", "45.0000", "22.368"],
+        ["200", "2.5000", "1.5000", "45.0000", "22.368"],
+        ["300", "4.5000", "3.5000", "45.0000", "22.368"],
+    ]
+    blocks = list(csv.reader(open(tmp_path / "out" / "fig3_blocks.csv")))
+    assert blocks[1:] == [["0", "0", "0", "200", "30", "15"], ["1", "1", "0", "200", "21", "17"]]
+
+
+def test_curves_of_different_protocols_are_refused() -> None:
+    a = fig3.OnlineRun(0, 0, 0, [100, 200], [1.0, 2.0], [], [], 15, 40.0)
+    b = fig3.OnlineRun(1, 1, 0, [250], [1.0], [], [], 15, 40.0)
+    with pytest.raises(SystemExit, match="bins differ"):
+        fig3.curve([a, b])
+
+
+@pytest.mark.slow
+def test_experiment_fig3_is_the_online_library_run_and_the_report_reads_it(runner, tmp_path) -> None:
+    """Two jobs of `+experiment=fig3` (seeds 0 and 5: tasks 0 and 5) at a toy budget: each logs
+    the binned reward of exactly the steps `run_online_abstraction` takes for that seed and
+    task, and the report's curve is their mean."""
+    from opi_runner.classifiers import DecisionTreeBlockClassifier
+    from opi_runner.online import run_online_abstraction
+    from opi_runner.opi import OPIConfig
+
+    budget = ["online.total_steps=1200", "online.rebuild_every=400", "online.bin_steps=300"]
+    runner("-m", "+experiment=fig3", "seed=0,5", "pictures=false", "tracking.experiment=fig3-toy", *budget)
+    expected = []
+    for seed, (position, height) in ((0, (0, 0)), (5, (1, 1))):
+        env = gym.make("opi/BlocksWorld-v0", goal_position=position, goal_height=height).unwrapped
+        online = run_online_abstraction(
+            env,
+            lambda: DecisionTreeBlockClassifier(16, observation_space=env.observation_space),
+            OPIConfig(ta=0, tc=0.0, max_blocks=100, projection_batch_size=4096),
+            total_steps=1200,
+            rebuild_every=400,
+            seed=seed,
+        )
+        expected.append((online.rewards.reshape(4, 300).mean(axis=1), online.rebuild_steps, online.num_blocks))
+    out = tmp_path / "report"
+    assert fig3.main(["--experiment", "fig3-toy", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
+    logged = fig3.online_runs(fig3.finished_runs(runner.uri, "fig3-toy", fig3.HISTORY))
+    assert [(r.run, r.goal_position, r.goal_height) for r in logged] == [(0, 0, 0), (5, 1, 1)]
+    for run, (bins, steps, blocks) in zip(logged, expected):
+        np.testing.assert_array_equal(run.reward_per_step, bins)
+        assert (run.rebuild_steps, run.num_blocks) == (steps, blocks)
+    rows = list(csv.DictReader(open(out / "fig3.csv")))
+    assert [r["mean_reward_per_step"] for r in rows] == [f"{m:.4f}" for m in np.mean([e[0] for e in expected], 0)]
+    cached = [json.loads(p.read_text()) for p in Path(tmp_path / "cache").glob("online-*/rebuilds.json")]
+    assert sorted(c["num_blocks"] for c in cached) == sorted(e[2] for e in expected)

@@ -1,59 +1,96 @@
-"""Figure 5 driver: the grid runs through the multirun machinery; the report has one row per cell."""
+"""Figure 5 report: which cells each panel plots, the grid's values, and what it reads from MLflow."""
 
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import pytest
+import yaml
+from fake_store import make_store
 
-from opi_runner.pipeline import fig5
+from opi_runner.reports import fig5
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_grid_table_and_outputs(tmp_path) -> None:
+def _cells(rewards: dict[tuple[int, float], float]) -> fig5.Cells:
+    return {k: (v, 0.0, 1) for k, v in rewards.items()}
+
+
+def test_two_panel_grid_plots_the_cross_not_the_best_cell() -> None:
+    # fig5_small_ta + fig5_small_tc: T_a swept at T_c = 0.9, T_c swept at T_a = 100. The best
+    # cell (0, 0.9) is not where the panels cross; the panels must stay at (100, 0.9).
+    rewards = {(0, 0.9): 9.0, (50, 0.9): 5.0, (100, 0.9): 4.0, (200, 0.9): 3.0, (100, 0.5): 8.0, (100, 0.99): 2.0}
+    panels = fig5.panel_cells(_cells(rewards))
+    assert panels["ta"] == (0.9, [(0, 0.9), (50, 0.9), (100, 0.9), (200, 0.9)])
+    assert panels["tc"] == (100, [(100, 0.5), (100, 0.9), (100, 0.99)])
+
+
+def test_full_grid_plots_through_the_best_cell() -> None:
+    rewards = {(ta, tc): float(ta == 50) * 5 + tc for ta in (0, 50, 100) for tc in (0.5, 0.9)}  # best (50, 0.9)
+    panels = fig5.panel_cells(_cells(rewards))
+    assert panels["ta"] == (0.9, [(0, 0.9), (50, 0.9), (100, 0.9)])
+    assert panels["tc"] == (50, [(50, 0.5), (50, 0.9)])
+
+
+def test_the_small_templates_are_two_panels_crossing_at_one_cell() -> None:
+    grids = []
+    for name in ("fig5_small_ta", "fig5_small_tc"):
+        params = yaml.safe_load((ROOT / "multirun_templates" / "sweep" / f"{name}.yaml").read_text())["hydra"]
+        params = params["sweeper"]["params"]
+        grids.append(
+            {
+                (int(ta), float(tc))
+                for ta in str(params["thresholds.ta"]).split(",")
+                for tc in str(params["thresholds.tc"]).split(",")
+            }
+        )
+    cells = _cells({k: 1.0 for k in grids[0] | grids[1]})
+    panels = fig5.panel_cells(cells)
+    assert set(panels["ta"][1]) == grids[0] and set(panels["tc"][1]) == grids[1]
+
+
+def test_report_reads_finished_planning_runs_from_mlflow(tmp_path) -> None:
+    def run(env, ta, tc, reward, status="FINISHED"):
+        params = {"env.name": env, "thresholds.ta": ta, "thresholds.tc": tc}
+        return {"params": params, "metrics": {"plan/mean_episode_reward": reward}, "status": status}
+
     runs = [
-        {"env": e, "ta": ta, "tc": tc, "reward": r + s}
-        for e, r in (("pucks_stack3", 9.0), ("pucks_stairs3", 4.0))
-        for ta in (0, 50)
-        for tc in (0.9, 0.99)
-        for s in (0.0, 1.0)
+        run("pucks_stack2", 0, 0.9, 4.0),
+        run("pucks_stack2", 0, 0.9, 6.0),
+        run("pucks_stack2", 100, 0.9, 10.0),
+        run("pucks_stack2", 100, 0.9, 0.0, status="FAILED"),  # not counted
+        run("pucks_stack3", 100, 0.9, 7.5),
+        {"params": {"env.name": "pucks_stack2"}, "metrics": {}},  # the sweep's parent run: no metric
     ]
-    table = fig5.grid_table(runs)
-    assert len(table) == 8 and table[("pucks_stack3", 0, 0.9)] == (9.5, 0.5, 2)
-    fig5.write_outputs(table, tmp_path, "smoke")
-    rows = list(csv.DictReader(open(tmp_path / "fig5.csv")))
-    assert len(rows) == 8 and {r["seeds"] for r in rows} == {"2"}
-    assert (tmp_path / "fig5.png").stat().st_size > 10_000
-
-
-def test_small_scale_runs_the_two_panels_and_paper_scale_the_grid() -> None:
-    small = fig5.GRIDS["small"]
-    assert fig5.sweeps(small) == [(small["ta"], [0.9]), ([100], small["tc"])]
-    paper = fig5.GRIDS["paper"]
-    assert fig5.sweeps(paper) == [(paper["ta"], paper["tc"])]
-
-
-def test_panels_at_fixed_thresholds(tmp_path) -> None:
-    runs = [
-        {"env": "pucks_stack2", "ta": ta, "tc": tc, "reward": 10.0 - ta / 100}
-        for ta, tc in ((0, 0.9), (50, 0.9), (100, 0.9), (100, 0.5), (100, 0.99))
+    uri = make_store(tmp_path, "fig5-smoke", runs)
+    assert fig5.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    rows = [tuple(r.values()) for r in csv.DictReader(open(tmp_path / "out" / "fig5.csv"))]
+    assert rows == [
+        ("pucks_stack2", "0", "0.9", "5.0000", "1.0000", "2"),
+        ("pucks_stack2", "100", "0.9", "10.0000", "0.0000", "1"),
+        ("pucks_stack3", "100", "0.9", "7.5000", "0.0000", "1"),
     ]
-    fig5.write_outputs(fig5.grid_table(runs), tmp_path, "small", panels_at=(100, 0.9))
-    assert len(list(csv.DictReader(open(tmp_path / "fig5.csv")))) == 5
-    assert (tmp_path / "fig5.png").exists()
+    assert (tmp_path / "out" / "fig5.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="no MLflow experiment 'fig5-paper'"):
+        fig5.main(["--scale", "paper", "--tracking-uri", uri, "--out", str(tmp_path / "out")])
 
 
 @pytest.mark.slow
-def test_fig5_run_and_report_at_smoke(tmp_path) -> None:
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    overrides = [
-        f"cache_dir={tmp_path / 'cache'}",
-        f"tracking.artifact_root={tmp_path / 'mlruns'}",
-        f"hydra.sweep.dir={tmp_path / 'multirun'}",
+def test_fig5_smoke_multirun_then_report(runner, tmp_path) -> None:
+    """`make reproduce-fig5 SCALE=smoke`: the template's multirun, then the report from MLflow."""
+    runner("-m", "+sweep=fig5_smoke", "tracking.experiment=fig5-smoke")
+    out = tmp_path / "results"
+    assert fig5.main(["--scale", "smoke", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "fig5.csv")))
+    assert [(r["env"], r["ta"], r["tc"], r["seeds"]) for r in rows] == [
+        ("pucks_stack2", "0", "0.9", "1"),
+        ("pucks_stack2", "100", "0.9", "1"),
     ]
-    args = ["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "results")]
-    assert fig5.main(["run", *args, *overrides]) == 0
-    grid = fig5.GRIDS["smoke"]
-    rows = list(csv.DictReader(open(tmp_path / "results" / "fig5.csv")))
-    assert len(rows) == len(grid["tasks"]) * len(grid["ta"]) * len(grid["tc"])
-    assert all(0.0 <= float(r["mean_reward"]) <= 10.0 for r in rows)
-    assert fig5.main(["report", *args]) == 0
+    rewards = {
+        int(k.data.params["thresholds.ta"]): k.data.metrics["plan/mean_episode_reward"]
+        for k in runner.runs("fig5-smoke")
+        if "plan/mean_episode_reward" in k.data.metrics
+    }
+    assert [float(r["mean_reward"]) for r in rows] == [round(rewards[0], 4), round(rewards[100], 4)]

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from fake_store import make_store
 
-from opi_runner.pipeline import table1
-from opi_runner.pipeline.table1 import Cell, beats, collect_cells, write_tables
+from opi_runner.reports import table1
+from opi_runner.reports.table1 import Cell, beats, collect_cells, write_tables
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_beats_uses_welch_and_never_reached_baselines() -> None:
@@ -26,7 +31,7 @@ def test_beats_uses_welch_and_never_reached_baselines() -> None:
 def test_report_shape_and_marks(tmp_path) -> None:
     rng = np.random.default_rng(0)
     runs = []
-    for pair in table1.PAIRS:
+    for pair in table1.PAPER:
         for trial in range(5):
             runs.append({"pair": pair, "method": "options", "steps_to_80pct": 1000 + rng.normal(0, 50)})
             runs.append(
@@ -68,47 +73,79 @@ def test_cell_text_counts_the_trials_that_reached_the_target() -> None:
     assert Cell([]).text() == "not run"
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1500)  # the suite's longest test: 4 sources and 30 transfer jobs (~4 min alone)
-def test_table1_run_and_report_every_pair_at_smoke(tmp_path) -> None:
-    """`table1 run` of all 10 pairs x 3 methods through the multirun machinery, then `report`
-    from the MLflow store alone. Shapes, not values: smoke budgets learn nothing."""
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    overrides = [
-        f"cache_dir={tmp_path / 'cache'}",
-        f"tracking.artifact_root={tmp_path / 'mlruns'}",
-        f"hydra.sweep.dir={tmp_path / 'multirun'}",
-    ]
-    args = ["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "results")]
-    assert table1.main(["run", *args, *overrides]) == 0
-    rows = list(csv.DictReader(open(tmp_path / "results" / "table1.csv")))
-    assert [r["pair"] for r in rows] == [title for _, _, title in table1.PAIRS.values()]
-    assert all(r["trials"] == "1" for r in rows)
-    assert not any("not run" in v for r in rows for v in r.values())
-    import mlflow
+def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
+    def run(method, steps, status="FINISHED", pair="stack2_to_stack3"):
+        metrics = {"transfer/num_timesteps": 5000.0, "transfer/steps_to_80pct": steps}
+        params = {"transfer.name": pair, "transfer.method": method}
+        return {"params": params, "metrics": metrics, "status": status}
 
-    client = mlflow.MlflowClient(uri)
-    exp = client.get_experiment_by_name("table1-smoke")
-    kids = [r for r in client.search_runs([exp.experiment_id], max_results=1000) if "mlflow.parentRunId" in r.data.tags]
+    runs = [
+        run("options", 1000),
+        run("options", 1200),
+        run("baseline", math.nan),  # never reached the target
+        run("baseline", 3000),
+        run("share_weights", 9999, status="FAILED"),  # not counted
+        run("share_weights", 4000, pair="stairs3_to_stack3"),
+        {"params": {"transfer.name": "stack2_to_stack3"}, "metrics": {}},  # the sweep's parent
+    ]
+    uri = make_store(tmp_path, "table1-small", runs)
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    rows = {r["pair"]: r for r in csv.DictReader(open(tmp_path / "out" / "table1.csv"))}
+    first = rows["2 stack -> 3 stack"]
+    assert (first["trials"], first["Options (ours)"], first["Baseline (ours)"], first["Share weights (ours)"]) == (
+        "2",
+        "1100 +- 141",
+        "3000 +- 0 (1/2)",
+        "not run",
+    )
+    assert rows["stairs 3 -> 3 stack"]["Share weights (ours)"] == "4000 +- 0"
+
+
+def _yaml(path: Path) -> dict:
+    return yaml.safe_load(path.read_text())
+
+
+@pytest.mark.parametrize("scale,trials", [("smoke", 1), ("small", 5), ("paper", 10)])
+def test_each_scales_template_runs_every_pair_method_and_trial(scale: str, trials: int) -> None:
+    template = _yaml(ROOT / "multirun_templates" / "sweep" / f"table1_{scale}.yaml")
+    params = template["hydra"]["sweeper"]["params"]
+    assert params["+table1_pair"].split(",") == list(table1.PAPER)
+    assert tuple(params["transfer.method"].split(",")) == table1.METHODS
+    assert params["seed"] == f"range({trials})"
+    assert f"override /scale: {scale}" in (ROOT / "multirun_templates" / "sweep" / f"table1_{scale}.yaml").read_text()
+
+
+@pytest.mark.parametrize("pair", list(table1.PAPER))
+def test_each_pair_runs_on_its_source_task(pair: str) -> None:
+    overrides = _yaml(ROOT / "multirun_templates" / "table1_pair" / f"{pair}.yaml")["defaults"]
+    transfer = _yaml(ROOT / "conf" / "transfer" / f"{pair}.yaml")
+    assert overrides == [{"override /env": transfer["source"]}, {"override /transfer": pair}]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_table1_smoke_multirun_then_report(runner, tmp_path) -> None:
+    """`make reproduce-table1 SCALE=smoke` on two pairs of one source (the command line narrows
+    the template's pairs): 2 pairs x 3 methods through the multirun machinery, one source per
+    seed shared by all six, then the report from the MLflow store alone. Shapes, not values:
+    smoke budgets learn nothing."""
+    pairs = ["stack2_to_stack3", "stack2_to_stairs3"]
+    runner("-m", "+sweep=table1_smoke", f"+table1_pair={','.join(pairs)}", "tracking.experiment=table1-smoke")
+    out = tmp_path / "results"
+    assert table1.main(["--scale", "smoke", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
+    rows = {r["pair"]: r for r in csv.DictReader(open(out / "table1.csv"))}
+    for pair, (title, _) in table1.PAPER.items():
+        ran = not any(v == "not run" for k, v in rows[title].items() if k.endswith("(ours)"))
+        assert ran == (pair in pairs) and rows[title]["trials"] == ("1" if pair in pairs else "0")
+    kids = [k for k in runner.runs("table1-smoke") if "mlflow.parentRunId" in k.data.tags]
     assert all(k.info.status == "FINISHED" for k in kids)
     cells = sorted((k.data.params["transfer.name"], k.data.params["transfer.method"]) for k in kids)
-    assert cells == sorted((pair, method) for pair in table1.PAIRS for method in table1.METHODS)
+    assert cells == sorted((pair, method) for pair in pairs for method in table1.METHODS)
     for kid in kids:
         assert "transfer/steps_to_80pct" in kid.data.metrics and kid.data.metrics["transfer/episodes"] > 0
         # The whole smoke budget, unless the trial stopped at the target (stop_at_target).
         assert kid.data.metrics["transfer/num_timesteps"] == 300 or kid.data.metrics["transfer/reached"] == 1
     assert len({k.data.tags["opi.cache.transfer"] for k in kids}) == len(kids)
-    # One source (collection, OPI) per source task and seed, shared by every pair and method using it.
-    sources = {k.data.params["env.name"]: set() for k in kids}
-    for kid in kids:
-        sources[kid.data.params["env.name"]].add(kid.data.tags["opi.cache.partition"])
-    assert sorted(sources) == sorted({source for source, _, _ in table1.PAIRS.values()})
-    assert all(len(keys) == 1 for keys in sources.values())
-    stack2 = [k for k in kids if k.data.params["transfer.name"] == "stack2_to_stack3"]
-    options = next(k for k in stack2 if k.data.params["transfer.method"] == "options")
-    assert options.data.metrics["transfer/option_episode_share"] > 0
-    # The report step alone rebuilds the same tables from the store.
-    before = (tmp_path / "results" / "table1.md").read_text()
-    (tmp_path / "results" / "table1.md").unlink()
-    assert table1.main(["report", *args]) == 0
-    assert (tmp_path / "results" / "table1.md").read_text() == before
+    assert len({k.data.tags["opi.cache.partition"] for k in kids}) == 1  # one source, shared
+    options = [k for k in kids if k.data.params["transfer.method"] == "options"]
+    assert all(k.data.metrics["transfer/option_episode_share"] > 0 for k in options)

@@ -13,14 +13,11 @@ import hashlib
 import json
 import logging
 import os
-import pickle
 import shutil
 import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from opi_runner import __version__
 
@@ -70,50 +67,3 @@ class StageCache:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
         return final, False
-
-
-class CachedFitClassifier:
-    """A classifier whose ``fit`` is looked up in a :class:`StageCache` first.
-
-    OPI retrains its classifier on every iteration, and the jobs of a T_a x T_c grid train on
-    the same dataset with the same labels and seeds until their thresholds make the partitions
-    differ (the first iteration's labels are always the reward split). The key is the
-    classifier's settings, the dataset's key, the labels, the actions and the seed, so a
-    cached fit is the fit this job would have made. Everything else is delegated.
-    """
-
-    def __init__(self, inner: Any, cache: StageCache, settings: Mapping[str, Any], dataset_key: str) -> None:
-        self.inner = inner
-        self.cache = cache
-        self.settings = dict(settings)
-        self.dataset_key = dataset_key
-
-    def fit(self, states: Any, actions: Any, labels: Any, num_blocks: int, *, seed: int) -> dict[str, float]:
-        digest = hashlib.sha256()
-        for array in (actions, labels):
-            array = np.ascontiguousarray(array)
-            digest.update(f"{array.dtype}{array.shape}".encode())
-            digest.update(array.tobytes())
-        spec = {
-            "settings": self.settings,
-            "num_blocks": int(num_blocks),
-            "seed": int(seed),
-            "pairs": digest.hexdigest(),
-        }
-        key = stage_key("fit", spec, {"collect": self.dataset_key})
-
-        def compute(out: Path) -> None:
-            metrics = self.inner.fit(states, actions, labels, num_blocks, seed=seed)
-            with open(out / "classifier.pkl", "wb") as fh:
-                pickle.dump((self.inner, metrics), fh)
-
-        path, _ = self.cache.get_or_compute(key, compute)
-        with open(path / "classifier.pkl", "rb") as fh:
-            self.inner, metrics = pickle.load(fh)
-        return metrics
-
-    def __getattr__(self, name: str) -> Any:
-        # num_actions, predict_proba, predict_all_actions, ...: the fitted classifier's.
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import re
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 # `group.key=A,B,other=C`: a second `key=` inside one override's value.
 _JOINED_SWEEP = re.compile(r"^(?P<key>[\w.]+)=(?P<values>[^=\s]*?),(?P<other>[A-Za-z_][\w]*)=(?P<rest>.*)$")
@@ -40,31 +39,3 @@ def check_argv(argv: Sequence[str]) -> None:
     if hint:
         print(hint, file=sys.stderr)
         raise SystemExit(2)
-
-
-def launch_multirun(overrides: Sequence[str]) -> bool:
-    """``python run.py -m OVERRIDES`` in a subprocess (the report drivers' runs); True on success."""
-    import os
-    import subprocess
-
-    from opi_runner.pipeline.paths import ROOT_ENV, project_root
-
-    cmd = [sys.executable, str(project_root() / "run.py"), "-m", *overrides]
-    print("+", " ".join(cmd[1:]), flush=True)
-    return subprocess.run(cmd, env={**os.environ, ROOT_ENV: str(project_root())}).returncode == 0
-
-
-def report_parser(doc: str, scales: Sequence[str]):
-    """The command line the report drivers share: ``run|report``, ``--scale``, ``--out``,
-    ``--tracking-uri`` and trailing Hydra overrides (parse with ``parse_intermixed_args``)."""
-    import argparse
-
-    from opi_runner.pipeline.paths import project_root
-
-    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=("run", "report"))
-    parser.add_argument("--scale", choices=sorted(scales), default="small")
-    parser.add_argument("--out", type=Path, default=project_root() / "results")
-    parser.add_argument("--tracking-uri", default=f"sqlite:///{project_root() / 'mlflow.db'}")
-    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every job, e.g. hydra/launcher=joblib")
-    return parser

@@ -18,6 +18,10 @@ def project_root() -> Path:
 
 
 def register_resolvers() -> None:
-    """``${project_root:}`` in configs; registered wherever configs are resolved (workers too)."""
+    """``${project_root:}``, ``${mod:a,b}`` and ``${floordiv:a,b}`` in configs; registered wherever configs are resolved (workers too)."""
     if not OmegaConf.has_resolver("project_root"):
         OmegaConf.register_new_resolver("project_root", lambda: str(project_root()))
+    # Integer arithmetic for configs derived from the seed (+experiment=fig3: run i, task i mod 12).
+    if not OmegaConf.has_resolver("mod"):
+        OmegaConf.register_new_resolver("mod", lambda a, b: int(a) % int(b))
+        OmegaConf.register_new_resolver("floordiv", lambda a, b: int(a) // int(b))

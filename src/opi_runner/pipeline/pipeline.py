@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import logging
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +16,14 @@ from opi_runner.pipeline.stages import (
     collect_series,
     collect_stage,
     load_partition,
+    load_quotient,
     make_env,
+    online_series,
+    online_stage,
     partition_metrics,
     partition_stage,
     plan_stage,
+    transfer_series,
     transfer_stage,
 )
 from opi_runner.pipeline.tracking import Tracker
@@ -77,8 +79,7 @@ def _pictures(
         viz.plot_learning_curve(series["step"], series["episode_reward"], path)
         tracker.log_artifact(path, "pictures")
     if planned is not None:
-        with open(planned.path / "quotient.pkl", "rb") as fh:
-            quotient = pickle.load(fh)
+        quotient = load_quotient(planned)
         path = out_dir / "quotient_mdp.png"
         viz.plot_quotient_graph(quotient, path)
         tracker.log_artifact(path, "pictures")
@@ -115,6 +116,13 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
     stages = set(cfg.stages)
     cache_tags: dict[str, str] = {}
 
+    if "online" in stages:
+        _online(cfg, cache, tracker, summary, cache_tags, out_dir)
+    if not stages & {"collect", "partition", "plan", "transfer"}:
+        tracker.set_tags(cache_tags)
+        tracker.log_metrics(summary)
+        return summary
+
     collected = collect_stage(cfg, cache, allowed="collect" in stages)
     cache_tags["opi.cache.collect"] = collected.key
     summary.update(collected.metrics)
@@ -149,7 +157,7 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
         transferred = transfer_stage(cfg, cache, collected, partitioned)
         cache_tags["opi.cache.transfer"] = transferred.key
         summary.update(transferred.metrics)
-        series = json.loads((transferred.path / "series.json").read_text())
+        series = transfer_series(transferred)
         for name in ("episode_reward", "episode_length", "success"):
             tracker.log_series(f"transfer/{name}", series["step"], series[name])
 
@@ -160,7 +168,7 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
     if cfg.pictures and transferred is not None:
         from opi_runner import viz
 
-        series = json.loads((transferred.path / "series.json").read_text())
+        series = transfer_series(transferred)
         path = out_dir / "transfer_learning_curve.png"
         viz.plot_learning_curve(
             series["step"],
@@ -170,3 +178,34 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
         )
         tracker.log_artifact(path, "pictures")
     return summary
+
+
+def _online(
+    cfg: RunConfig,
+    cache: StageCache,
+    tracker: Tracker,
+    summary: dict[str, float],
+    cache_tags: dict[str, str],
+    out_dir: Path,
+) -> None:
+    """The online stage: its metrics, its per-step series and (pictures) its reward curve."""
+    online = online_stage(cfg, cache)
+    cache_tags["opi.cache.online"] = online.key
+    summary.update(online.metrics)
+    series = online_series(cfg, online)
+    for name, (steps, values) in series.items():
+        tracker.log_series(name, steps, values)
+    if cfg.pictures:
+        from opi_runner import viz
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / "online_reward_per_step.png"
+        steps, values = series["online/reward_per_step"]
+        viz.plot_learning_curve(
+            steps,
+            values,
+            path,
+            window=1,
+            title=f"{cfg.env.name}: reward per time step (bins of {cfg.online.bin_steps})",
+        )
+        tracker.log_artifact(path, "pictures")

@@ -14,7 +14,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 SCALES = ("smoke", "small", "paper")
-STAGES = ("collect", "partition", "plan", "transfer")
+STAGES = ("collect", "partition", "plan", "transfer", "online")
 COLLECTORS = ("random", "mixed", "dqn")
 CLASSIFIERS = ("decision_tree", "knn", "drn")
 TRANSFER_METHODS = ("none", "options", "baseline", "share_weights")
@@ -112,6 +112,15 @@ class PlanConfig:
 
 
 @dataclass
+class OnlineConfig:
+    # Stage `online` (Figure 3): steps per run, a rebuild every `rebuild_every` steps, and the
+    # logged reward per time step averaged over bins of `bin_steps` (it must divide total_steps).
+    total_steps: int = 15_000
+    rebuild_every: int = 3000
+    bin_steps: int = 500
+
+
+@dataclass
 class TransferConfig:
     name: str = "none"
     method: str = "none"
@@ -147,6 +156,7 @@ class RunConfig:
     thresholds: ThresholdsConfig = field(default_factory=ThresholdsConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     stages: list[str] = field(default_factory=lambda: list(STAGES))
@@ -216,6 +226,12 @@ def validate(cfg: RunConfig) -> None:
     _at_least("plan.episodes", cfg.plan.episodes, 1)
     _within("plan.gamma", cfg.plan.gamma, 0.0, 1.0)
     _one_of("transfer.method", cfg.transfer.method, TRANSFER_METHODS)
+    for name in ("total_steps", "rebuild_every", "bin_steps"):
+        _at_least(f"online.{name}", getattr(cfg.online, name), 1)
+    if cfg.online.total_steps % cfg.online.bin_steps:
+        raise ConfigError(
+            f"online.bin_steps={cfg.online.bin_steps} must divide online.total_steps={cfg.online.total_steps}"
+        )
     _one_of("device", cfg.device, DEVICES)
     _at_least("threads", cfg.threads, 1)
     if cfg.env.goal_height is not None:

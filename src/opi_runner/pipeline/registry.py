@@ -1,0 +1,126 @@
+"""What the stages look up by name: an env's exact model and a classifier's factory.
+
+A new env with an enumerable model registers its builder in :data:`EXACT_MODELS` (keyed by
+Gymnasium id); a new classifier registers a :class:`ClassifierSpec` in :data:`CLASSIFIERS` (keyed
+by its ``classifier.name``). The stages only look the names up, so neither needs a stage edit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+
+from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.pipeline.stages.common import show_progress
+
+if TYPE_CHECKING:
+    from opi_runner.classifiers.base import StateActionClassifier
+    from opi_runner.envs.exact_model import ExactModel
+
+
+# ----------------------------------------------------------------------------- exact models
+def _blocks_world(base: Any) -> ExactModel | None:
+    from opi_runner.envs.blocks_world import blocks_world_exact_model
+
+    if base.failure_probability > 0:
+        return None  # stochastic: no deterministic model
+    return blocks_world_exact_model(
+        base.goal_position,
+        base.goal_height,
+        base.num_blocks,
+        base.num_positions,
+        num_distractor_colors=base.num_distractor_colors,
+    )
+
+
+def _grid_pucks(base: Any) -> ExactModel:
+    from opi_runner.envs.grid_pucks import grid_pucks_exact_model
+
+    return grid_pucks_exact_model(base.num_cells, base.num_pucks)
+
+
+# Gymnasium id -> builder of the enumerated deterministic model from the unwrapped env (None:
+# this configuration has none). Unlisted envs with a toy-text ``P`` table get one from it.
+EXACT_MODELS: dict[str, Callable[[Any], ExactModel | None]] = {
+    "opi/BlocksWorld-v0": _blocks_world,
+    "opi/GridPucks-v0": _grid_pucks,
+}
+
+
+def exact_model_for(env_id: str, env: gym.Env) -> ExactModel | None:
+    """The env's exact model (what partitions and plans are scored against), or None."""
+    from opi_runner.envs.exact_model import from_toy_text
+
+    base = env.unwrapped
+    if env_id in EXACT_MODELS:
+        return EXACT_MODELS[env_id](base)
+    if hasattr(base, "P"):
+        try:
+            return from_toy_text(env)
+        except ValueError:  # a stochastic toy-text env
+            return None
+    return None
+
+
+# ----------------------------------------------------------------------------- classifiers
+ClassifierFactory = Callable[[], "StateActionClassifier"]
+
+
+@dataclass(frozen=True)
+class ClassifierSpec:
+    """How to build one kind of classifier.
+
+    :ivar make: ``make(cfg, env)`` returns a zero-argument factory of fresh classifiers (OPI
+        trains a new one every iteration); it raises :class:`ConfigError` for an env it cannot
+        classify.
+    :ivar settings: the ``classifier.<settings>`` sub-config that belongs to this kind (part of
+        the partition's cache key only for this kind), or None.
+    :ivar cacheable_fits: whether ``classifier.cache_fits`` applies (fits worth caching).
+    """
+
+    make: Callable[[RunConfig, gym.Env], ClassifierFactory]
+    settings: str | None = None
+    cacheable_fits: bool = False
+
+
+def _tree(cfg: RunConfig, env: gym.Env) -> ClassifierFactory:
+    from opi_runner.classifiers import DecisionTreeBlockClassifier
+
+    n, space = int(env.action_space.n), env.observation_space
+    return lambda: DecisionTreeBlockClassifier(n, observation_space=space)
+
+
+def _knn(cfg: RunConfig, env: gym.Env) -> ClassifierFactory:
+    from opi_runner.classifiers import NearestNeighbourBlockClassifier
+
+    n, space = int(env.action_space.n), env.observation_space
+    return lambda: NearestNeighbourBlockClassifier(n, observation_space=space)
+
+
+def _drn(cfg: RunConfig, env: gym.Env) -> ClassifierFactory:
+    from opi_runner.classifiers import DRNBlockClassifier
+
+    if not isinstance(env.observation_space, gym.spaces.Dict) or "image" not in env.observation_space.spaces:
+        raise ConfigError(f"classifier=drn needs an image observation (the pucks world); env={cfg.env.name} has none")
+    d = cfg.classifier.drn
+    return lambda: DRNBlockClassifier(
+        filters=d.width,
+        steps=d.steps,
+        batch_size=d.batch_size,
+        learning_rate=d.learning_rate,
+        weight_decay=d.weight_decay,
+        eval_every=d.eval_every,
+        predict_batch_size=cfg.classifier.projection_batch_size,
+        device=cfg.device,
+        verbose=show_progress(),
+    )
+
+
+CLASSIFIERS: dict[str, ClassifierSpec] = {
+    "decision_tree": ClassifierSpec(_tree),
+    "knn": ClassifierSpec(_knn),
+    "drn": ClassifierSpec(_drn, settings="drn", cacheable_fits=True),
+}

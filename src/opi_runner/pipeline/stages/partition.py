@@ -1,0 +1,123 @@
+"""Stage 2, partition: Online Partition Iteration (Algorithms 2-4) on the collected dataset,
+scored against the exact minimal partition or the dataset's ground-truth labels."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.cached_classifier import CachedFitClassifier
+from opi_runner.pipeline.registry import CLASSIFIERS, ClassifierFactory, exact_model_for
+from opi_runner.pipeline.schema import RunConfig
+from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, require_cached, show_progress
+
+
+def partition_key(cfg: RunConfig, collected_key: str) -> str:
+    """Cache key of the partition stage: the classifier (only its own settings), thresholds,
+    seed, device and the dataset."""
+    spec = {
+        "classifier": config_dict(cfg.classifier),
+        "thresholds": config_dict(cfg.thresholds),
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
+    own = CLASSIFIERS[cfg.classifier.name].settings
+    for name in {s.settings for s in CLASSIFIERS.values()} - {None, own}:
+        spec["classifier"].pop(name, None)
+    return stage_key("partition", spec, {"collect": collected_key})
+
+
+def classifier_factory(
+    cfg: RunConfig, env: gym.Env, cache: StageCache | None = None, dataset_key: str | None = None
+) -> ClassifierFactory:
+    """Fresh classifiers of the configured kind; their fits go through the cache where the kind
+    allows it, ``classifier.cache_fits`` asks for it and a cache and dataset key are given."""
+    spec = CLASSIFIERS[cfg.classifier.name]
+    make = spec.make(cfg, env)
+    if not (spec.cacheable_fits and cfg.classifier.cache_fits and cache is not None and dataset_key is not None):
+        return make
+    settings = {"classifier": config_dict(cfg.classifier), "device": cfg.device}
+    return lambda: CachedFitClassifier(make(), cache, settings, dataset_key)
+
+
+def opi_config(cfg: RunConfig):
+    """The library's OPIConfig from ``thresholds`` (and the classifier's projection batch)."""
+    from opi_runner.opi import OPIConfig
+
+    t = cfg.thresholds
+    return OPIConfig(
+        ta=t.ta,
+        tc=t.tc,
+        max_blocks=t.max_blocks,
+        max_iterations=t.max_iterations,
+        ta_counts=t.ta_counts,
+        projection_batch_size=cfg.classifier.projection_batch_size,
+    )
+
+
+def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, allowed: bool = True) -> StageResult:
+    """OPI on the collected dataset; the result (with its final classifier) is ``partition.pkl``."""
+    key = partition_key(cfg, collected.key)
+    require_cached("partition", cache, key, allowed)
+
+    def compute(out: Path) -> None:
+        from opi_runner.experience import TransitionStore
+        from opi_runner.opi import online_partition_iteration
+
+        store = TransitionStore.load(collected.path / "dataset.npz")
+        env = make_env(cfg.env)
+        make_classifier = classifier_factory(cfg, env, cache, collected.key)
+        result = online_partition_iteration(
+            store, make_classifier, opi_config(cfg), seed=cfg.seed, progress=show_progress()
+        )
+        env.close()
+        with open(out / "partition.pkl", "wb") as fh:
+            pickle.dump(result, fh)
+
+    path, cached = cache.get_or_compute(key, compute)
+    return StageResult(key, path, cached)
+
+
+def load_partition(result: StageResult):
+    """The stage's :class:`opi_runner.opi.OPIResult`."""
+    with open(result.path / "partition.pkl", "rb") as fh:
+        return pickle.load(fh)
+
+
+def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: gym.Env) -> dict[str, float]:
+    """Blocks found, and agreement with the exact minimal partition or the ground truth."""
+    from opi_runner.experience import TransitionStore
+    from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
+
+    metrics = {
+        "partition/num_blocks": float(result.num_blocks),
+        "partition/num_state_blocks": float(result.num_state_blocks),
+        "partition/iterations": float(len(result.trace)),
+        "partition/converged": float(result.converged),
+    }
+    last = result.trace[-1] if result.trace else {}
+    for name, value in last.items():
+        if name not in ("iteration", "num_blocks", "num_state_blocks") and isinstance(value, (int, float)):
+            metrics[f"partition/{name}"] = float(value)
+    store = TransitionStore.load(collected.path / "dataset.npz")
+    model = exact_model_for(cfg.env.id, env)
+    reference = None
+    if model is not None:
+        exact = minimal_partition(model)
+        metrics["partition/minimal_blocks"] = float(exact.num_blocks)
+        metrics["partition/minimal_state_blocks"] = float(exact.num_state_blocks)
+        reference = store_pair_labels(store, model, exact)
+    elif store.labels is not None and np.all(store.labels >= 0):
+        reference = store.labels
+    if reference is not None:
+        scores = score_partition(result.block_labels, reference)
+        metrics["partition/ari"] = scores["ari"]
+        metrics["partition/nmi"] = scores["nmi"]
+        metrics["partition/purity"] = scores["purity"]
+        metrics["partition/reference_blocks_visited"] = float(scores["reference_blocks"])
+    return metrics

@@ -1,0 +1,73 @@
+"""Stage 4, transfer: learn the target task with options from the source's quotient MDP, or one
+of the DQN baselines (Section 5.1, Table 1)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from opi_runner.pipeline.cache import StageCache, stage_key
+from opi_runner.pipeline.schema import RunConfig
+from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, show_progress
+from opi_runner.pipeline.stages.partition import load_partition
+
+
+def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> str:
+    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and the source."""
+    spec = {
+        "transfer": config_dict(cfg.transfer),
+        "dqn": config_dict(cfg.collect.dqn),
+        "tc": cfg.thresholds.tc,
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
+    return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
+
+
+def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, partitioned: StageResult) -> StageResult:
+    """Writes ``metrics.json`` (``transfer/steps_to_80pct`` and the rest) and the per-episode ``series.json``."""
+    key = transfer_key(cfg, collected.key, partitioned.key)
+    target = cfg.transfer.target_env
+    assert target is not None  # preflight checks it
+
+    def compute(out: Path) -> None:
+        from opi_runner.quotient import QuotientMDP
+        from opi_runner.transfer import train_on_target
+
+        result = load_partition(partitioned)
+        source_dqn = collected.path / "dqn.zip"
+        trained = train_on_target(
+            cfg.transfer.method,
+            target.id,
+            dict(target.kwargs),
+            dqn_config(cfg, cfg.transfer.steps),
+            steps=cfg.transfer.steps,
+            seed=cfg.seed,
+            source_quotient=QuotientMDP.from_partition(result),
+            source_classifier=result.classifier,
+            source_tc=cfg.thresholds.tc,
+            source_dqn_path=source_dqn if source_dqn.exists() else None,
+            device=cfg.device,
+            progress=show_progress(),
+            stop_at_target=cfg.transfer.stop_at_target,
+        )
+        metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
+        (out / "metrics.json").write_text(json.dumps(metrics))
+        series = {
+            "step": trained.episode_end_steps.tolist(),
+            "episode_reward": trained.episode_returns.tolist(),
+            "episode_length": trained.episode_lengths.tolist(),
+            "success": trained.episode_successes.astype(float).tolist(),
+            "option": trained.episode_options.tolist(),
+        }
+        (out / "series.json").write_text(json.dumps(series))
+
+    path, cached = cache.get_or_compute(key, compute)
+    result = StageResult(key, path, cached)
+    result.metrics = result.read_json("metrics.json")
+    return result
+
+
+def transfer_series(result: StageResult) -> dict[str, list[float]]:
+    """Per-episode end step, return, length, success and option share of the target run."""
+    return result.read_json("series.json", {})

@@ -1,0 +1,54 @@
+"""The reports' one door to MLflow: finished runs of an experiment, as plain records."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Run:
+    """One finished job: its flattened config (``params``), last metric values and the
+    per-step history of the metrics asked for."""
+
+    params: dict[str, str]
+    metrics: dict[str, float]
+    history: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+    start_time: int = 0
+
+
+def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> list[Run]:
+    """Every FINISHED run of ``experiment`` (oldest first), with the histories of ``history``.
+
+    :raises SystemExit: the experiment does not exist (nothing was run into it).
+    """
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise SystemExit(f"error: no MLflow experiment {experiment!r} in {uri}; run its `make reproduce-*` first")
+    found = client.search_runs([exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000)
+    runs = []
+    for r in sorted(found, key=lambda r: r.info.start_time):
+        series = {}
+        for name in history:
+            if name in r.data.metrics:
+                points = client.get_metric_history(r.info.run_id, name)
+                series[name] = sorted((int(m.step), float(m.value)) for m in points)
+        runs.append(Run(dict(r.data.params), dict(r.data.metrics), series, int(r.info.start_time)))
+    return runs
+
+
+def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
+    """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
+    root = Path(os.environ.get("OPI_PROJECT_ROOT") or Path(__file__).resolve().parents[3])
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scale", choices=list(scales), default="small")
+    parser.add_argument("--out", type=Path, default=root / "results")
+    parser.add_argument("--tracking-uri", default=f"sqlite:///{root / 'mlflow.db'}")
+    parser.add_argument("--experiment", default=None, help="MLflow experiment (default: <report>-<scale>)")
+    return parser
