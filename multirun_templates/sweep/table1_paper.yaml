@@ -1,5 +1,5 @@
 # @package _global_
-# Table 1 at scale=paper: the paper's protocol, a GPU job: 10 trials of 400 000 transfer steps at 112x112.
+# Table 1 at scale=paper: the paper's protocol, a GPU job: 10 trials at 112x112.
 # 10 pairs x 3 methods x 10 trial(s) (trial = seed); the transfer budget is conf/scale/paper.yaml's
 # transfer.steps. The source stages (DQN collection, OPI, quotient MDP) are cached once per source
 # task and seed and shared by every pair and method using them.

@@ -1,5 +1,5 @@
 # @package _global_
-# Table 1 at scale=small: CPU: 5 trials of 10 000 transfer steps at 56x56 (conf/scale/small.yaml), resumable.
+# Table 1 at scale=small: CPU: 5 trials at 56x56, resumable.
 # 10 pairs x 3 methods x 5 trial(s) (trial = seed); the transfer budget is conf/scale/small.yaml's
 # transfer.steps. The source stages (DQN collection, OPI, quotient MDP) are cached once per source
 # task and seed and shared by every pair and method using them.

@@ -1,5 +1,5 @@
 # @package _global_
-# Table 1 at scale=smoke: CI: 1 trial; smoke budgets (transfer.steps=300) learn nothing, they exercise the machinery.
+# Table 1 at scale=smoke: CI: 1 trial; smoke budgets learn nothing, they exercise the machinery.
 # 10 pairs x 3 methods x 1 trial(s) (trial = seed); the transfer budget is conf/scale/smoke.yaml's
 # transfer.steps. The source stages (DQN collection, OPI, quotient MDP) are cached once per source
 # task and seed and shared by every pair and method using them.

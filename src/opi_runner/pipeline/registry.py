@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 
 from opi_runner.pipeline.schema import ConfigError, RunConfig
-from opi_runner.pipeline.stages.common import show_progress
+from opi_runner.progress import interactive as show_progress
 
 if TYPE_CHECKING:
     from opi_runner.classifiers.base import StateActionClassifier

@@ -18,8 +18,8 @@ from opi_runner.pipeline.stages.common import (
     episode_series,
     make_env,
     require_cached,
-    show_progress,
 )
+from opi_runner.progress import interactive as show_progress
 
 
 def collect_key(cfg: RunConfig) -> str:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,11 +14,6 @@ import numpy as np
 
 from opi_runner.pipeline.cache import StageCache
 from opi_runner.pipeline.schema import ConfigError, EnvConfig, RunConfig
-
-
-def show_progress() -> bool:
-    """Progress bars only on a terminal (quiet in CI logs and sweeps' log files)."""
-    return sys.stdout.isatty()
 
 
 def make_env(env_cfg: EnvConfig, **extra: Any) -> gym.Env:

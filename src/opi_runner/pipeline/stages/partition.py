@@ -14,7 +14,8 @@ from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.cached_classifier import CachedFitClassifier
 from opi_runner.pipeline.registry import CLASSIFIERS, ClassifierFactory, exact_model_for
 from opi_runner.pipeline.schema import RunConfig
-from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, require_cached, show_progress
+from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, require_cached
+from opi_runner.progress import interactive as show_progress
 
 
 def partition_key(cfg: RunConfig, collected_key: str) -> str:

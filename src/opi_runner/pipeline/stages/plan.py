@@ -14,8 +14,9 @@ import numpy as np
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.registry import exact_model_for
 from opi_runner.pipeline.schema import RunConfig
-from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, show_progress
+from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env
 from opi_runner.pipeline.stages.partition import load_partition
+from opi_runner.progress import interactive as show_progress
 from opi_runner.spaces_util import obs_stack
 
 
