@@ -125,7 +125,8 @@ def preflight(cfg: RunConfig) -> list[str]:
     :raises ConfigError: naming the key and what is allowed.
     """
     from opi_runner.pipeline.cache import StageCache
-    from opi_runner.pipeline.stages import check_cached_inputs, check_env, exact_model_for, make_env
+    from opi_runner.pipeline.registry import exact_model_for
+    from opi_runner.pipeline.stages import check_cached_inputs, check_env, make_env
 
     if cfg.tracking.enabled:
         check_tracking(cfg.tracking)
@@ -159,7 +160,7 @@ def preflight(cfg: RunConfig) -> list[str]:
     # Trees and 1-NN do generalise over real-valued observations, so such a run is legitimate;
     # but without an exact model nothing scores its partition, and OPI's guarantee (Lemma 2)
     # is for finite state spaces.
-    unscored_continuous = not _finite_observations(space) and exact_model_for(cfg.env, env) is None
+    unscored_continuous = not _finite_observations(space) and exact_model_for(cfg.env.id, env) is None
     env.close()
     if cfg.collect.name == "mixed" and not has_mask:
         raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")

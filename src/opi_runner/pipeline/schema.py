@@ -31,7 +31,7 @@ from opi_runner.opi import OPIConfig
 from opi_runner.transfer.config import METHODS, TransferConfig
 
 SCALES = ("smoke", "small", "paper")
-STAGES = ("collect", "partition", "plan", "transfer")
+STAGES = ("collect", "partition", "plan", "transfer", "online")
 COLLECTORS = ("random", "mixed", "dqn")
 CLASSIFIERS = ("decision_tree", "knn", "drn")
 TRANSFER_METHODS = ("none", *METHODS)
@@ -126,6 +126,21 @@ class PlanConfig:
 
 
 @dataclass
+class OnlineConfig:
+    # Stage `online` (Figure 3): steps per run, a rebuild every `rebuild_every` steps, and the
+    # logged reward per time step averaged over bins of `bin_steps` (it must divide total_steps).
+    total_steps: int = 15_000
+    rebuild_every: int = 3000
+    bin_steps: int = 500
+
+    def __post_init__(self) -> None:
+        for name in ("total_steps", "rebuild_every", "bin_steps"):
+            _at_least(name, getattr(self, name), 1)
+        if self.total_steps % self.bin_steps:
+            raise ValueError(f"bin_steps must divide total_steps={self.total_steps}, got {self.bin_steps}")
+
+
+@dataclass
 class TransferGroupConfig(TransferConfig):
     """The ``transfer`` group: a Table 1 pair (conf/transfer/<pair>.yaml) and the transfer
     settings, which are the fields of :class:`opi_runner.transfer.TransferConfig` (declared,
@@ -179,6 +194,7 @@ class RunConfig:
     thresholds: OPIConfig = field(default_factory=OPIConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     transfer: TransferGroupConfig = field(default_factory=TransferGroupConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     stages: list[str] = field(default_factory=lambda: list(STAGES))
