@@ -63,9 +63,11 @@ CASES = [
     (["stages=[]"], "stages=[] is not allowed; it must list at least one of collect, partition, plan, transfer"),
     (
         ["stages=[collect,bogus]"],
-        "stages=['collect', 'bogus'] is not allowed; it must be one of collect, partition, plan, transfer (got 'bogus')",
+        "stages=['collect', 'bogus'] is not allowed; it must be one of collect, partition, plan, transfer, online (got 'bogus')",
     ),
     (["scale.pucks_cells=0"], "scale.pucks_cells=0"),
+    (["online.bin_steps=7"], "online.bin_steps=7 is not allowed; it must divide total_steps=15000"),
+    (["online.rebuild_every=0"], "online.rebuild_every=0"),
     (["collect.steps=0"], "collect.steps=0"),
     (["collect.last_n=0"], "collect.last_n=0"),
     (["collect=mixed", "collect.succeed_prob=2"], "collect.succeed_prob=2.0"),
