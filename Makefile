@@ -10,12 +10,13 @@ SCALE ?= small
 OVERRIDES ?=
 PYTEST_ARGS ?=
 
-.PHONY: install run test lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
+.PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
 	@echo "make run       the default job: blocks world, decision tree, collect -> partition -> plan"
 	@echo "make test      ruff (lint + format check), then the whole test suite"
+	@echo "make test-cluster  sweeps on a real one-node SLURM (with accounting) and on Ray; root, apt-get"
 	@echo "make lint      ruff check and ruff format --check only"
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
@@ -45,6 +46,23 @@ lint: install
 
 test: install lint
 	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
+
+# Scheduler tests: a one-node SLURM with accounting on localhost (scripts/cluster/slurm.sh
+# installs slurm-wlm, slurmdbd, munge, mariadb-server with apt-get when missing: root), then Ray
+# in its own venv: the `ray` extra downgrades cloudpickle (<3) and joblib (<1.6), which must
+# not land in .venv. Every daemon is stopped again; the target fails if one is left.
+RAY_VENV := .venv-ray
+RAY_STAMP := $(RAY_VENV)/.installed
+
+$(RAY_STAMP): pyproject.toml
+	test -x $(RAY_VENV)/bin/python || $(PYTHON) -m venv $(RAY_VENV)
+	$(RAY_VENV)/bin/python -m pip install --upgrade --quiet pip
+	$(RAY_VENV)/bin/python -c "import torch" 2>/dev/null || $(RAY_VENV)/bin/python -m pip install --quiet torch==$(TORCH_VERSION)
+	$(RAY_VENV)/bin/python -m pip install --quiet -e ".[ray,dev]"
+	touch $(RAY_STAMP)
+
+test-cluster: install $(RAY_STAMP)
+	PY=$(PY) RAY_PY=$(RAY_VENV)/bin/python bash scripts/cluster/test.sh $(PYTEST_ARGS)
 
 bench: install
 	$(PY) bench/bench_envs.py
