@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import re
 import subprocess
 import time
 import uuid
@@ -28,8 +29,18 @@ def parents(runs):
 
 
 def by_param(runs, key: str) -> dict[str, object]:
-    """Child runs keyed by one swept parameter's value."""
-    return {r.data.params[key]: r for r in children(runs)}
+    """Child runs keyed by one swept value: the run's param, else (a job that failed before its run
+    opened logs none) the ``key=value`` or ``leaf=value`` in its run name."""
+    in_name = re.compile(rf"(?:^|[ ,])(?:{re.escape(key)}|{re.escape(key.rsplit('.', 1)[-1])})=([^ ,]+)")
+    found = {}
+    for run in children(runs):
+        value = run.data.params.get(key)
+        if value is None:
+            match = in_name.search(run.info.run_name or "")
+            value = match.group(1) if match else None
+        if value is not None:
+            found[value] = run
+    return found
 
 
 class Slurm:

@@ -67,8 +67,9 @@ def _wait(what: str, seconds: float, check) -> object:
 
 @pytest.mark.timeout(SWEEP_TIMEOUT + 120)
 def test_scancel_ends_the_run_killed_and_the_sweep_returns(runner, slurm) -> None:
-    # Job 1 collects for minutes; job 0 is quick. Cancel job 1 once its MLflow run is RUNNING.
-    args = runner.args("-m", *BLOCKS, "collect.steps=1000,3000000", *slurm.overrides)
+    # Job 0 collects for minutes, job 1 for seconds. Cancel job 0 once its MLflow run is RUNNING:
+    # submitit's own launcher would stop at job 0 then, not waiting for job 1.
+    args = runner.args("-m", *BLOCKS, "collect.steps=3000000,300000", *slurm.overrides)
     env = {**os.environ, "OPI_PROJECT_ROOT": str(ROOT), "PYTHONUNBUFFERED": "1"}
     sweep = subprocess.Popen(
         [sys.executable, str(ROOT / "run.py"), *args],
@@ -83,12 +84,14 @@ def test_scancel_ends_the_run_killed_and_the_sweep_returns(runner, slurm) -> Non
         def long_job_running():
             try:
                 kid = by_param(runner.runs(), "collect.steps").get("3000000")
-            except Exception:  # noqa: BLE001 - the store may not exist yet
+            except Exception:  # noqa: BLE001 - sqlite busy
                 return None
             return kid if kid is not None and kid.info.status == "RUNNING" else None
 
-        _wait("the long job's MLflow run to start", 180, long_job_running)
-        (job_id,) = [j for j in slurm.queued() if j.endswith("_1")]
+        # Submitted means the launching process has created the store: reading it earlier races its creation.
+        _wait("the sweep's submission", 120, lambda: [j for j in slurm.queued() if j.endswith("_0")])
+        _wait("the long job's MLflow run to start", 120, long_job_running)
+        (job_id,) = [j for j in slurm.queued() if j.endswith("_0")]
         subprocess.run(["scancel", job_id], check=True, timeout=30)
         out, _ = sweep.communicate(timeout=SWEEP_TIMEOUT)
     finally:
@@ -96,9 +99,10 @@ def test_scancel_ends_the_run_killed_and_the_sweep_returns(runner, slurm) -> Non
             sweep.kill()
             sweep.communicate()
     assert sweep.returncode != 0, out[-3000:]
+    assert f"SLURM job {job_id} ended without a result" in out  # the launcher waited for the others
     kids = by_param(runner.runs(), "collect.steps")
     assert kids["3000000"].info.status == "KILLED"
-    assert kids["1000"].info.status == "FINISHED"
+    assert kids["300000"].info.status == "FINISHED"
     (parent,) = parents(runner.runs())
     assert parent.info.status in ("FAILED", "KILLED")
     assert slurm.settled()[job_id].startswith("CANCELLED")  # and nothing of the sweep left running

@@ -7,6 +7,8 @@
 defaults:
   - submitit_slurm
 
+# submitit's SLURM launcher that waits for every job (a cancelled one comes back FAILED).
+_target_: hydra_plugins.opi_runner_slurm.SlurmLauncher
 cpus_per_task: 1
 mem_gb: 4
 timeout_min: 60
