@@ -9,6 +9,8 @@ import time
 import uuid
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 BLOCKS = ("scale=smoke", "pictures=false")
 
@@ -41,6 +43,13 @@ def by_param(runs, key: str) -> dict[str, object]:
         if value is not None:
             found[value] = run
     return found
+
+
+def needs_sweeper(what: str) -> None:
+    """xfail the rest of a test while the sweeper that works in the launching process (issue 10
+    items 2 and 6: bad values and finished jobs dealt with before submission) is not on this branch."""
+    if importlib.util.find_spec("hydra_plugins.opi_runner_sweeper") is None:
+        pytest.xfail(f"{what} needs hydra_plugins.opi_runner_sweeper (the sweeps work), not merged here yet")
 
 
 class Slurm:

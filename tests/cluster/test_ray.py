@@ -4,7 +4,7 @@ pins cloudpickle<3 and an older joblib, which the project's .venv must not get).
 from __future__ import annotations
 
 import pytest
-from clusterlib import BLOCKS, by_param, children, parents, ray_processes
+from clusterlib import BLOCKS, by_param, children, needs_sweeper, parents, ray_processes
 
 pytestmark = pytest.mark.ray
 
@@ -47,6 +47,7 @@ def test_ray_bad_value_fails_in_mlflow(runner) -> None:
     assert proc.returncode != 0
     kids = by_param(runner.runs(), "seed")
     assert kids["0"].info.status == "FINISHED"
+    needs_sweeper("a FAILED child for a job that fails before its run opens")
     assert kids["-1"].info.status == "FAILED"
     (parent,) = parents(runner.runs())
     assert parent.info.status == "FAILED"

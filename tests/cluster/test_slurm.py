@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from clusterlib import BLOCKS, ROOT, by_param, children, parents
+from clusterlib import BLOCKS, ROOT, by_param, children, needs_sweeper, parents
 
 pytestmark = pytest.mark.slurm
 
@@ -38,6 +38,7 @@ def test_grid_finishes_and_a_rerun_submits_nothing(runner, slurm) -> None:
     ran = [k.info.run_id for k in children(runner.runs()) if "job/seconds" in k.data.metrics]
     assert sorted(ran) == sorted(k.info.run_id for k in kids.values())  # nothing ran again
     # Finished jobs are skipped in the launching process: nothing reaches the queue.
+    needs_sweeper("skipping finished jobs before submission")
     assert slurm.jobs() == submitted
 
 
@@ -47,9 +48,11 @@ def test_a_bad_value_fails_in_mlflow_while_slurm_says_completed(runner, slurm) -
     assert proc.returncode != 0
     kids = by_param(runner.runs(), "seed")
     assert kids["0"].info.status == "FINISHED"
-    # Hydra catches the job's exception and returns it: to SLURM the job ran to its end.
+    # To SLURM every submitted job ran to its end, one whose Python raised too (before the
+    # launching-process sweeper, seed=-1 was submitted): Hydra catches the error and returns it.
     assert set(slurm.settled().values()) == {"COMPLETED"}
     # MLflow is the source of truth: the bad value is a FAILED child.
+    needs_sweeper("a FAILED child for a job that fails before its run opens")
     assert kids["-1"].info.status == "FAILED"
     (parent,) = parents(runner.runs())
     assert parent.info.status == "FAILED"
