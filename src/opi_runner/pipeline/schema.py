@@ -7,17 +7,19 @@ the key); ranges are checked by :func:`validate`, which runs before any compute 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from opi_runner.transfer.config import METHODS, TransferConfig
+
 SCALES = ("smoke", "small", "paper")
-STAGES = ("collect", "partition", "plan", "transfer")
+STAGES = ("collect", "partition", "plan", "transfer", "online")
 COLLECTORS = ("random", "mixed", "dqn")
 CLASSIFIERS = ("decision_tree", "knn", "drn")
-TRANSFER_METHODS = ("none", "options", "baseline", "share_weights")
+TRANSFER_METHODS = ("none", *METHODS)
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -112,16 +114,37 @@ class PlanConfig:
 
 
 @dataclass
-class TransferConfig:
+class OnlineConfig:
+    # Stage `online` (Figure 3): steps per run, a rebuild every `rebuild_every` steps, and the
+    # logged reward per time step averaged over bins of `bin_steps` (it must divide total_steps).
+    total_steps: int = 15_000
+    rebuild_every: int = 3000
+    bin_steps: int = 500
+
+
+@dataclass
+class TransferGroupConfig(TransferConfig):
+    """The ``transfer`` group: a Table 1 pair (conf/transfer/<pair>.yaml) and the transfer
+    settings, which are the fields of :class:`opi_runner.transfer.TransferConfig` (declared,
+    documented and range-checked there only). ``method=none``: no transfer stage."""
+
     name: str = "none"
     method: str = "none"
     source: Optional[str] = None
     target: Optional[str] = None
     # The target task's env config, composed from conf/env by the pair's defaults list.
     target_env: Optional[EnvConfig] = None
-    steps: int = 10_000
-    # End a run once the 80% metric is reached (Table 1 needs only the metric).
-    stop_at_target: bool = False
+
+    def __post_init__(self) -> None:
+        _one_of("transfer.method", self.method, TRANSFER_METHODS)
+        try:
+            self.check_settings()
+        except ValueError as error:  # the message starts with the field's name
+            raise ConfigError(f"transfer.{error}") from None
+
+    def settings(self) -> TransferConfig:
+        """The algorithm's settings alone (no pair), for :func:`opi_runner.transfer.train.train_on_target`."""
+        return TransferConfig(**{f.name: getattr(self, f.name) for f in fields(TransferConfig)})
 
 
 @dataclass
@@ -146,7 +169,8 @@ class RunConfig:
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     thresholds: ThresholdsConfig = field(default_factory=ThresholdsConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
-    transfer: TransferConfig = field(default_factory=TransferConfig)
+    transfer: TransferGroupConfig = field(default_factory=TransferGroupConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     stages: list[str] = field(default_factory=lambda: list(STAGES))
@@ -202,7 +226,7 @@ def validate(cfg: RunConfig) -> None:
     _at_least("collect.dqn.n_envs", d.n_envs, 1)
     _one_of("collect.dqn.second_stride", str(d.second_stride), ("1", "2"))
     if d.conv_layers is not None:
-        from opi_runner.dqn.policy import validate_conv_layers
+        from opi_runner.dqn.layers import validate_conv_layers
 
         try:
             validate_conv_layers(d.conv_layers)
@@ -216,6 +240,12 @@ def validate(cfg: RunConfig) -> None:
     _at_least("plan.episodes", cfg.plan.episodes, 1)
     _within("plan.gamma", cfg.plan.gamma, 0.0, 1.0)
     _one_of("transfer.method", cfg.transfer.method, TRANSFER_METHODS)
+    for name in ("total_steps", "rebuild_every", "bin_steps"):
+        _at_least(f"online.{name}", getattr(cfg.online, name), 1)
+    if cfg.online.total_steps % cfg.online.bin_steps:
+        raise ConfigError(
+            f"online.bin_steps={cfg.online.bin_steps} must divide online.total_steps={cfg.online.total_steps}"
+        )
     _one_of("device", cfg.device, DEVICES)
     _at_least("threads", cfg.threads, 1)
     if cfg.env.goal_height is not None:
