@@ -12,6 +12,8 @@ defaults:
   - scale: small
   - _self_
   - override hydra/job_logging: default
+  # Checks, skips and names every grid point before submission (opi_runner/pipeline/sweep.py).
+  - override hydra/sweeper: opi
 
 stages: [collect, partition, plan, transfer]
 seed: 0
@@ -32,6 +34,9 @@ hydra:
     env_set:
       # One BLAS thread per job: parallel sweeps on few cores.
       OMP_NUM_THREADS: "1"
+      # Set per grid point by the sweeper (opi_runner/pipeline/sweep.py): run name and parent run.
+      OPI_RUN_NAME: ""
+      OPI_PARENT_RUN_ID: ""
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

@@ -1,5 +1,6 @@
-# Embedded MLflow store: sqlite in the project root, artifacts in ./mlruns (`make ui` opens it).
+# Embedded MLflow store: sqlite in the project root (`make ui` opens it), artifacts in mlruns/
+# beside the store wherever tracking.uri points (a server URI: the server's own artifact store).
 enabled: true
 uri: sqlite:///${project_root:}/mlflow.db
 experiment: opi-runner
-artifact_root: ${project_root:}/mlruns
+artifact_root: ${artifacts_beside:${.uri}}

@@ -26,7 +26,6 @@ class Runner:
         return [
             *flags,
             f"tracking.uri={self.uri}",
-            f"tracking.artifact_root={self.tmp / 'mlruns'}",
             f"cache_dir={self.tmp / 'cache'}",
             f"hydra.run.dir={self.tmp / 'outputs'}",
             f"hydra.sweep.dir={self.tmp / 'multirun'}",

@@ -34,8 +34,8 @@ def test_threshold_grid_with_joblib(runner) -> None:
     assert all(k.info.status == "FINISHED" for k in kids) and parent.info.status == "FINISHED"
     grid = {(k.data.params["thresholds.ta"], k.data.params["thresholds.tc"]) for k in kids}
     assert grid == {("0", "0.0"), ("0", "0.5"), ("5", "0.0"), ("5", "0.5")}
-    # Run names come from the overrides.
-    assert all("thresholds.ta=" in k.info.run_name for k in kids)
+    # Run names: the swept values only, by their short key.
+    assert {k.info.run_name for k in kids} == {"ta=0 tc=0.0", "ta=0 tc=0.5", "ta=5 tc=0.0", "ta=5 tc=0.5"}
     # The dataset was collected once for the whole grid.
     assert len({k.data.tags["opi.cache.collect"] for k in kids}) == 1
 
@@ -115,3 +115,148 @@ def test_sigterm_ends_the_run_killed(runner) -> None:
     (run,) = runner.runs()
     assert run.info.status == "KILLED"
     assert proc.returncode != 0
+
+
+def _summary(runner, run_id: str) -> list[dict[str, str]]:
+    import csv
+
+    import mlflow
+
+    path = mlflow.MlflowClient(runner.uri).download_artifacts(run_id, "summary.csv", str(runner.tmp))
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_rerun_of_a_finished_grid_submits_nothing_and_lists_every_point(runner) -> None:
+    grid = ("-m", *BLOCKS, "thresholds.ta=0,5", "thresholds.tc=0.0,0.9", "resume=true")
+    first = runner(*grid)
+    (parent,) = parents(runner.runs())
+    kids = {k.info.run_name: k for k in children(runner.runs())}
+    # Only what varies names a child: no constant override, no path.
+    assert set(kids) == {"ta=0 tc=0.0", "ta=0 tc=0.9", "ta=5 tc=0.0", "ta=5 tc=0.9"}
+    rows = {r["job"]: r for r in _summary(runner, parent.info.run_id)}
+    assert set(rows) == set(kids)
+    for name, kid in kids.items():
+        assert rows[name]["status"] == "FINISHED" and rows[name]["run"] == kid.info.run_id
+        assert float(rows[name]["plan reward"]) == kid.data.metrics["plan/mean_episode_reward"]
+        assert int(rows[name]["num_blocks"]) == kid.data.metrics["partition/num_blocks"]
+        # The console and the sweep's run.log end with the same one-line-per-job table.
+        line = next(x for x in first.stdout.splitlines() if x.startswith(name + " "))
+        assert "FINISHED" in line and kid.info.run_id[:8] in line
+        assert line in (runner.tmp / "multirun" / "run.log").read_text()
+    assert parent.data.metrics["sweep/finished"] == 4
+
+    # The same grid with the cache elsewhere: the same jobs, so nothing is submitted, and the
+    # new parent lists every point with the run that computed it.
+    again = runner(*grid, f"cache_dir={runner.tmp / 'other-cache'}")
+    out = again.stdout + again.stderr
+    assert out.count("already FINISHED") == 4 and "Launching" not in out
+    runs = runner.runs()
+    assert len(children(runs)) == 4
+    second = next(p for p in parents(runs) if p.info.run_id != parent.info.run_id)
+    assert second.info.status == "FINISHED"
+    rows = {r["job"]: r for r in _summary(runner, second.info.run_id)}
+    assert {n: (r["status"], r["run"]) for n, r in rows.items()} == {
+        n: ("SKIPPED", k.info.run_id) for n, k in kids.items()
+    }
+    assert all(r["plan reward"] != "-" for r in rows.values())
+    note = second.data.tags["mlflow.note.content"]
+    assert all(f"runs/{k.info.run_id}" in note for k in kids.values())
+    # No absolute path in any run's name or tags.
+    for run in runs:
+        assert str(runner.tmp) not in run.info.run_name
+        assert not [v for v in run.data.tags.values() if str(runner.tmp) in v]
+
+
+def test_bad_values_become_failed_children_that_never_ran(runner) -> None:
+    # tc=1.5: refused by validation in the launching process, never submitted;
+    # classifier=drn on blocks world: refused by the job's preflight, before its run opened.
+    proc = runner("-m", *BLOCKS, "classifier=decision_tree,drn", "thresholds.tc=0.0,1.5", check=False)
+    assert proc.returncode == 1
+    assert "error: 3 of 4 jobs failed" in proc.stderr and "Traceback" not in proc.stderr
+    assert "Launching 2 jobs" in proc.stdout + proc.stderr
+    import mlflow
+
+    client = mlflow.MlflowClient(runner.uri)
+    (parent,) = parents(runner.runs())
+    assert parent.info.status == "FAILED"
+    kids = {k.info.run_name: k for k in children(runner.runs())}
+    assert kids["classifier=decision_tree tc=0.0"].info.status == "FINISHED"
+    for name in ("classifier=drn tc=0.0", "classifier=decision_tree tc=1.5", "classifier=drn tc=1.5"):
+        kid = kids[name]
+        assert kid.info.status == "FAILED" and kid.data.tags["opi.error"].startswith("error: ")
+        assert not kid.data.metrics  # nothing ran
+        text = open(client.download_artifacts(kid.info.run_id, "error.txt", str(runner.tmp))).read()
+        assert ("thresholds.tc=1.5" if "1.5" in name else "classifier=drn") in text
+    rows = {r["job"]: r["status"] for r in _summary(runner, parent.info.run_id)}
+    assert sorted(rows.values()) == ["FAILED", "FAILED", "FAILED", "FINISHED"]
+
+
+def test_a_grid_that_does_not_compose_leaves_nothing(runner) -> None:
+    for args, hint in (
+        (("thresholds.ta=0,5", "tc=0.0,0.9"), "tc is not a config key; did you mean thresholds.tc?"),
+        (("env=blocksworld,grid_pucks",), "Available options in 'env': blocks_world"),
+    ):
+        proc = runner("-m", *BLOCKS, *args, check=False)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.startswith("error: ") and hint in proc.stderr and "Traceback" not in proc.stderr
+        assert not (runner.tmp / "mlflow.db").exists()  # no store, no parent
+
+
+def _wait_for(predicate, timeout: float, what: str):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            value = predicate()
+        except Exception:  # noqa: BLE001 - the store is still being created
+            value = None
+        if value:
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_sigterm_ends_a_joblib_sweep_and_its_workers(runner) -> None:
+    import os
+
+    grid = ("-m", *BLOCKS, "collect.steps=100000", "seed=0,1,2,3", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "run.py"), *runner.args(*grid)],
+        cwd=runner.tmp,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # its own process group: every worker of the sweep is in it
+    )
+    try:
+        # The parent-run file is written once the store exists (no race on its creation).
+        _wait_for(lambda: (runner.tmp / "multirun" / "mlflow_parent_run_id").exists(), 240, "the parent run")
+        _wait_for(lambda: sum(k.info.status == "RUNNING" for k in children(runner.runs())) >= 1, 240, "a job")
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.time() + 10
+        while time.time() < deadline:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError("processes of the sweep still alive 10 s after SIGTERM")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert proc.returncode == 143
+    runs = runner.runs()
+    assert not [r for r in runs if r.info.status == "RUNNING"]
+    (parent,) = parents(runs)
+    assert parent.info.status == "KILLED"
+    assert any(k.info.status == "KILLED" for k in children(runs))
+
+    runner(*grid)
+    done = [k for k in children(runner.runs()) if k.info.status == "FINISHED"]
+    assert sorted(k.data.params["seed"] for k in done) == ["0", "1", "2", "3"]  # each once

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from opi_runner import __version__
+from opi_runner.pipeline import liveness
 
 log = logging.getLogger(__name__)
 _DONE = "DONE"
@@ -53,7 +54,8 @@ class StageCache:
         if self.has(key):
             log.info("cache hit %s", key)
             return final, True
-        tmp = self.root / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        # The owner in the name lets the next sweep remove it if this process is killed.
+        tmp = self.root / f".tmp-{key}-{liveness.owner()}-{uuid.uuid4().hex[:8]}"
         tmp.mkdir(parents=True)
         try:
             compute(tmp)

@@ -1,4 +1,9 @@
-"""Hydra callback: one MLflow parent run per multirun, created before any job starts."""
+"""Hydra callback: one MLflow parent run per multirun, for sweepers other than ours.
+
+The default sweeper (``hydra/sweeper=opi``, opi_runner/pipeline/sweep.py) creates and ends
+the parent itself, after every grid point composed; with another sweeper (e.g. Optuna) this
+callback gives the jobs a parent, and each job then skips itself if it already FINISHED.
+"""
 
 from __future__ import annotations
 
@@ -28,14 +33,16 @@ class MlflowSweepCallback(Callback):
         self.uri: str | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        if not config.tracking.enabled:
+        from opi_runner.pipeline.sweep import SWEEPER_TARGET, run_name
+
+        if not config.tracking.enabled or config.hydra.sweeper.get("_target_") == SWEEPER_TARGET:
             return
         self.uri = str(config.tracking.uri)
         experiment_id = tracking.setup_experiment(
             self.uri, str(config.tracking.artifact_root), str(config.tracking.experiment)
         )
         sweep_dir = Path(str(config.hydra.sweep.dir))
-        overrides = " ".join(config.hydra.overrides.task)
+        overrides = run_name(list(config.hydra.overrides.task))
         tags = {"opi.kind": "sweep", "opi.overrides": overrides, **tracking.git_state(project_root())}
         self.parent_run_id = tracking.create_parent_run(self.uri, experiment_id, f"sweep {overrides}".strip(), tags)
         sweep_dir.mkdir(parents=True, exist_ok=True)

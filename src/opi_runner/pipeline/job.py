@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import random
 import sys
 import time
@@ -10,7 +11,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from opi_runner.pipeline import tracking
+from opi_runner.pipeline import liveness, sweep, tracking
 from opi_runner.pipeline.paths import project_root
 from opi_runner.pipeline.schema import ConfigError, RunConfig, validate
 
@@ -26,12 +27,14 @@ def _hydra_runtime() -> dict[str, Any]:
         return {"multirun": False, "output_dir": None, "sweep_dir": None, "overrides": [], "name": "default"}
     hc = HydraConfig.get()
     overrides = list(hc.overrides.task)
+    multirun = hc.mode == RunMode.MULTIRUN
     return {
-        "multirun": hc.mode == RunMode.MULTIRUN,
+        "multirun": multirun,
         "output_dir": hc.runtime.output_dir,
-        "sweep_dir": hc.sweep.dir if hc.mode == RunMode.MULTIRUN else None,
+        "sweep_dir": hc.sweep.dir if multirun else None,
         "overrides": overrides,
-        "name": hc.job.override_dirname or "default",
+        # The sweeper names a grid point from what varies; a single run from its overrides.
+        "name": (os.environ.get(sweep.RUN_NAME_ENV) if multirun else None) or sweep.run_name(overrides),
     }
 
 
@@ -67,32 +70,45 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         preflight(run_cfg)
     except ConfigError as exc:
         if runtime["multirun"]:
+            _record_failed(cfg, runtime, f"error: {exc}")
             raise
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 
-    seed_everything(
-        run_cfg.seed, run_cfg.threads, uses_torch=run_cfg.classifier.name == "drn" or run_cfg.collect.name == "dqn"
-    )
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    assert isinstance(resolved, dict)
-    identity = {k: v for k, v in resolved.items() if k not in ("tracking", "pictures", "resume")}
+    try:
+        seed_everything(
+            run_cfg.seed, run_cfg.threads, uses_torch=run_cfg.classifier.name == "drn" or run_cfg.collect.name == "dqn"
+        )
+    except Exception as exc:
+        if runtime["multirun"]:
+            _record_failed(cfg, runtime, f"{type(exc).__name__}: {exc}")
+        raise
+    identity = _identity(cfg)
     digest = tracking.config_hash(identity)
 
     from opi_runner.pipeline.pipeline import run_pipeline
 
+    log.info(
+        "job %s: env=%s classifier=%s seed=%s", runtime["name"], run_cfg.env.name, run_cfg.classifier.name, run_cfg.seed
+    )
+    if not runtime["multirun"]:  # a sweep does this once, in the launching process
+        liveness.clean_stale_temporaries(run_cfg.cache_dir)
     if not run_cfg.tracking.enabled:
         return run_pipeline(run_cfg, tracking.NullTracker(), runtime["output_dir"])
 
     t = run_cfg.tracking
     experiment_id = tracking.setup_experiment(t.uri, t.artifact_root, t.experiment)
+    if not runtime["multirun"]:
+        tracking.reap_stale_runs(t.uri, experiment_id)
+    # Our sweeper submits no finished job; another sweeper's job skips itself here.
     if runtime["multirun"] and run_cfg.resume:
         done = tracking.find_finished(t.uri, experiment_id, digest)
         if done:
             log.info("skipping %s: an identical config already FINISHED as MLflow run %s", runtime["name"], done)
             return {}
-    parent = tracking.read_parent_run_id(runtime["sweep_dir"]) if runtime["multirun"] else None
+    parent = _parent_run(runtime)
     tags = {
+        "opi.overrides": " ".join(o for o in runtime["overrides"] if not o.startswith(sweep.WHERE)),
         tracking.CONFIG_HASH_TAG: digest,
         "opi.seed": str(run_cfg.seed),
         "opi.env": run_cfg.env.name,
@@ -108,14 +124,54 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         summary = run_pipeline(run_cfg, tracker, runtime["output_dir"])
         summary["job/seconds"] = time.time() - started
         tracker.log_metrics({"job/seconds": summary["job/seconds"]})
-    _report(run_cfg, summary, t.uri, experiment_id, tracker.run_id)
+    _report(run_cfg, runtime["name"], summary, t.uri, experiment_id, tracker.run_id)
     return summary
 
 
-def _report(cfg: RunConfig, summary: dict[str, float], uri: str, experiment_id: str, run_id: str | None) -> None:
-    """Print the result and where to look at it."""
+def _identity(cfg: DictConfig) -> dict[str, Any]:
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(resolved, dict)
+    return tracking.job_identity(resolved)
+
+
+def _parent_run(runtime: dict[str, Any]) -> str | None:
+    """The sweep's parent run: from our sweeper's env_set, else from the callback's file."""
+    if not runtime["multirun"]:
+        return None
+    return os.environ.get(sweep.PARENT_RUN_ENV) or tracking.read_parent_run_id(runtime["sweep_dir"])
+
+
+def _record_failed(cfg: DictConfig, runtime: dict[str, Any], error: str) -> None:
+    """A job of a sweep that fails before its run opens still shows, as a FAILED child."""
+    try:
+        t = cfg.tracking
+        if not t.enabled:
+            return
+        experiment_id = tracking.setup_experiment(str(t.uri), str(t.artifact_root), str(t.experiment))
+        tags = {tracking.CONFIG_HASH_TAG: tracking.config_hash(_identity(cfg))}
+        tracking.record_failed_run(str(t.uri), experiment_id, runtime["name"], tags, _parent_run(runtime), error)
+    except Exception as exc:  # noqa: BLE001 - the job's own error is the one to report
+        log.warning("could not record the failed job in MLflow: %s", exc)
+
+
+def _ui_hint(uri: str) -> str:
+    """How to open the UI over this store."""
+    from opi_runner.pipeline.paths import project_root
+
+    if uri == f"sqlite:///{project_root() / 'mlflow.db'}":
+        return "make ui"
+    return f".venv/bin/mlflow ui --backend-store-uri {uri} --port 5000"
+
+
+def _report(
+    cfg: RunConfig, name: str, summary: dict[str, float], uri: str, experiment_id: str, run_id: str | None
+) -> None:
+    """Log the result (console and the job's run.log) and where to look at it."""
     lines = [f"{k:36s} {int(v) if float(v).is_integer() else round(v, 4)}" for k, v in sorted(summary.items())]
-    print("\n".join(["", f"opi-runner: env={cfg.env.name} classifier={cfg.classifier.name} seed={cfg.seed}", *lines]))
-    print(f"MLflow run {run_id} (experiment {experiment_id}) in {uri}")
-    print(f"  look at it: make ui, then http://127.0.0.1:5000/#/experiments/{experiment_id}/runs/{run_id}")
+    head = f"opi-runner {name}: env={cfg.env.name} classifier={cfg.classifier.name} seed={cfg.seed}"
+    where = [
+        f"MLflow run {run_id} (experiment {experiment_id}) in {uri}",
+        f"  look at it: {_ui_hint(uri)}, then {sweep.ui_link(experiment_id, str(run_id))}",
+    ]
+    log.info("\n".join(["", head, *lines, *where]))
     sys.stdout.flush()

@@ -18,6 +18,10 @@ def project_root() -> Path:
 
 
 def register_resolvers() -> None:
-    """``${project_root:}`` in configs; registered wherever configs are resolved (workers too)."""
+    """``${project_root:}`` and ``${artifacts_beside:URI}`` in configs; registered wherever configs are resolved (workers too)."""
     if not OmegaConf.has_resolver("project_root"):
         OmegaConf.register_new_resolver("project_root", lambda: str(project_root()))
+    if not OmegaConf.has_resolver("artifacts_beside"):
+        from opi_runner.pipeline.tracking import artifacts_beside
+
+        OmegaConf.register_new_resolver("artifacts_beside", artifacts_beside)

@@ -1,7 +1,7 @@
 """MLflow tracking: one run per Hydra job, one parent run per multirun, FAILED/KILLED on errors.
 
 The store is a local sqlite file (MLflow 3 refuses ``file:`` stores by default) with artifacts
-in the project's ``mlruns/``. The store and the parent run are created once, in the process
+in ``mlruns/`` beside it. The store and the parent run are created once, in the process
 that launches the sweep, before any job starts: parallel jobs then only insert rows, which
 sqlite serialises, instead of racing on the schema migration.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -23,7 +24,12 @@ from typing import Any
 
 PARENT_RUN_FILE = "mlflow_parent_run_id"
 CONFIG_HASH_TAG = "opi.config_hash"
+ERROR_TAG = "opi.error"
+# What a job's identity leaves out: where it logs and caches (absolute paths: the same job
+# moved to another cache or store is the same job) and what only changes its output.
+NOT_IDENTITY = ("tracking", "cache_dir", "pictures", "resume")
 _RETRIES = 8
+log = logging.getLogger(__name__)
 
 
 class JobTerminated(BaseException):
@@ -42,8 +48,19 @@ def _retry(fn, *args, **kwargs):
     raise AssertionError("unreachable")
 
 
+def artifacts_beside(uri: str) -> str:
+    """Default artifact root: ``mlruns/`` in the directory of a sqlite store (so a store moved
+    elsewhere takes its artifacts along); empty for a server, which decides itself."""
+    if uri.startswith("sqlite:///"):
+        return str(Path(uri.removeprefix("sqlite:///")).parent / "mlruns")
+    if uri.startswith("file:"):
+        return uri.removeprefix("file:").removeprefix("//")
+    return ""
+
+
 def setup_experiment(uri: str, artifact_root: str, experiment: str) -> str:
-    """Point MLflow at ``uri`` and return the id of ``experiment``, creating it if needed."""
+    """Point MLflow at ``uri`` and return the id of ``experiment``, creating it if needed
+    (artifacts under ``artifact_root``; empty: the store's default)."""
     import mlflow
 
     mlflow.set_tracking_uri(uri)
@@ -51,13 +68,12 @@ def setup_experiment(uri: str, artifact_root: str, experiment: str) -> str:
     found = _retry(client.get_experiment_by_name, experiment)
     if found is not None:
         return found.experiment_id
-    Path(artifact_root).mkdir(parents=True, exist_ok=True)
+    location = None
+    if artifact_root:
+        Path(artifact_root).mkdir(parents=True, exist_ok=True)
+        location = Path(artifact_root, experiment).resolve().as_uri()
     try:
-        return _retry(
-            client.create_experiment,
-            experiment,
-            artifact_location=Path(artifact_root, experiment).resolve().as_uri(),
-        )
+        return _retry(client.create_experiment, experiment, artifact_location=location)
     except Exception:  # noqa: BLE001 - another process created it first
         return _retry(client.get_experiment_by_name, experiment).experiment_id
 
@@ -72,6 +88,11 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             flat[name] = value
     return flat
+
+
+def job_identity(resolved: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a resolved job config that decides what the job computes."""
+    return {k: v for k, v in resolved.items() if k not in NOT_IDENTITY}
 
 
 def config_hash(config: Mapping[str, Any]) -> str:
@@ -111,6 +132,122 @@ def find_finished(uri: str, experiment_id: str, digest: str) -> str | None:
         max_results=1,
     )
     return runs[0].info.run_id if runs else None
+
+
+def finished_by_hash(uri: str, experiment_id: str) -> dict[str, Any]:
+    """The latest FINISHED run of every config hash in an experiment (one query for a grid)."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    runs = _retry(
+        client.search_runs,
+        [experiment_id],
+        filter_string="attributes.status = 'FINISHED'",
+        order_by=["attributes.start_time ASC"],
+        max_results=50_000,
+    )
+    return {r.data.tags[CONFIG_HASH_TAG]: r for r in runs if CONFIG_HASH_TAG in r.data.tags}
+
+
+def children_of(uri: str, parent_run_id: str) -> list:
+    """Every child run of a parent run."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    parent = _retry(client.get_run, parent_run_id)
+    return _retry(
+        client.search_runs,
+        [parent.info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{parent_run_id}'",
+        max_results=50_000,
+    )
+
+
+def owner_tags() -> dict[str, str]:
+    """Who runs this run (``reap_stale_runs`` reads them): process, host, a first heartbeat."""
+    from opi_runner.pipeline import liveness
+
+    return {
+        liveness.PID_TAG: str(os.getpid()),
+        liveness.HOST_TAG: liveness.host(),
+        liveness.HEARTBEAT_TAG: str(int(time.time())),
+    }
+
+
+@contextlib.contextmanager
+def heartbeat(uri: str, run_id: str) -> Iterator[None]:
+    """Refresh the run's heartbeat tag while the block runs."""
+    import mlflow
+
+    from opi_runner.pipeline import liveness
+
+    client = mlflow.MlflowClient(uri)
+    with liveness.heartbeat(lambda: client.set_tag(run_id, liveness.HEARTBEAT_TAG, str(int(time.time())))):
+        yield
+
+
+def reap_stale_runs(uri: str, experiment_id: str, now: float | None = None) -> list[str]:
+    """End KILLED every RUNNING run whose process is gone: a dead pid on this host, or (from
+    another host, or without the tags) no heartbeat for ``liveness.STALE_SECONDS``."""
+    import mlflow
+
+    from opi_runner.pipeline import liveness
+
+    client = mlflow.MlflowClient(uri)
+    now = time.time() if now is None else now
+    running = _retry(
+        client.search_runs, [experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=50_000
+    )
+    reaped = []
+    for run in running:
+        tags = run.data.tags
+        dead = None
+        if liveness.PID_TAG in tags and liveness.HOST_TAG in tags:
+            dead = liveness.owner_dead(int(tags[liveness.PID_TAG]), tags[liveness.HOST_TAG])
+        if dead is None:
+            last = float(tags.get(liveness.HEARTBEAT_TAG, run.info.start_time / 1000))
+            dead = now - last > liveness.STALE_SECONDS
+        if dead:
+            _retry(client.set_tag, run.info.run_id, ERROR_TAG, "its process died without ending the run")
+            _retry(client.set_terminated, run.info.run_id, "KILLED")
+            reaped.append(run.info.run_id)
+    if reaped:
+        log.warning("marked %d stale RUNNING run(s) KILLED: %s", len(reaped), reaped)
+    return reaped
+
+
+def kill_running_children(uri: str, parent_run_id: str) -> list[str]:
+    """End KILLED the parent's children still RUNNING (their process was just ended)."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    killed = [r.info.run_id for r in children_of(uri, parent_run_id) if r.info.status == "RUNNING"]
+    for run_id in killed:
+        _retry(client.set_terminated, run_id, "KILLED")
+    return killed
+
+
+def record_failed_run(
+    uri: str,
+    experiment_id: str,
+    run_name: str,
+    tags: Mapping[str, str],
+    parent_run_id: str | None,
+    error: str,
+) -> str:
+    """A FAILED run for a job that failed before its run opened (bad value, failed preflight):
+    the error as the ``opi.error`` tag and ``error.txt``, nothing computed."""
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    all_tags = {**tags, ERROR_TAG: error[:5000]}
+    if parent_run_id:
+        all_tags["mlflow.parentRunId"] = parent_run_id
+    run_id = _retry(client.create_run, experiment_id, run_name=run_name, tags=all_tags).info.run_id
+    with contextlib.suppress(Exception):
+        _retry(client.log_text, run_id, error + "\n", "error.txt")
+    _retry(client.set_terminated, run_id, "FAILED")
+    return run_id
 
 
 class Tracker:
@@ -205,16 +342,23 @@ def mlflow_job_run(
     import mlflow
 
     client = mlflow.MlflowClient(uri)
-    all_tags = dict(tags)
+    all_tags = {**tags, **owner_tags()}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
     run = _retry(client.create_run, experiment_id, run_name=run_name, tags=all_tags)
     tracker = MlflowTracker(uri, run.info.run_id)
     try:
-        with sigterm_as_exception():
+        with sigterm_as_exception(), heartbeat(uri, run.info.run_id):
             yield tracker
     except (KeyboardInterrupt, JobTerminated):
         _retry(client.set_terminated, run.info.run_id, "KILLED")
+        from opi_runner.pipeline import liveness
+
+        if not liveness.is_launcher():
+            # A worker process (joblib, submitit, SLURM) would catch the exception and go on
+            # to its next job: its sweep or its scheduler is ending it, so it ends now.
+            logging.shutdown()
+            os._exit(143)
         raise
     except BaseException:
         with tempfile.TemporaryDirectory() as tmp:
@@ -233,23 +377,18 @@ def create_parent_run(uri: str, experiment_id: str, name: str, tags: Mapping[str
     import mlflow
 
     client = mlflow.MlflowClient(uri)
-    return _retry(client.create_run, experiment_id, run_name=name, tags=dict(tags)).info.run_id
+    return _retry(client.create_run, experiment_id, run_name=name, tags={**tags, **owner_tags()}).info.run_id
 
 
-def finish_parent_run(uri: str, run_id: str) -> str:
-    """End the parent run: FAILED if any child failed or was killed, else FINISHED."""
+def finish_parent_run(uri: str, run_id: str, status: str | None = None) -> str:
+    """End the parent run with ``status``; by default FAILED if any child failed or was
+    killed, else FINISHED."""
     import mlflow
 
     client = mlflow.MlflowClient(uri)
-    parent = _retry(client.get_run, run_id)
-    children = _retry(
-        client.search_runs,
-        [parent.info.experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{run_id}'",
-        max_results=10_000,
-    )
-    bad = [c for c in children if c.info.status in ("FAILED", "KILLED")]
-    status = "FAILED" if bad else "FINISHED"
+    if status is None:
+        bad = [c for c in children_of(uri, run_id) if c.info.status in ("FAILED", "KILLED")]
+        status = "FAILED" if bad else "FINISHED"
     _retry(client.set_terminated, run_id, status)
     return status
 
