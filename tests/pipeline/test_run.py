@@ -12,8 +12,14 @@ def finished(runs):
 @pytest.mark.parametrize("env", ["blocks_world", "grid_pucks"])
 def test_tabular_envs_end_to_end(runner, env: str) -> None:
     proc = runner(f"env={env}", "scale=smoke")
-    assert "plan/mean_episode_reward" in proc.stdout and "make ui" in proc.stdout
+    # The UI over this store, and a link that opens the run (not MLflow 3's GenAI start page).
+    assert f"mlflow ui --backend-store-uri {runner.uri}" in proc.stdout
     (run,) = runner.runs()
+    assert f"/runs/{run.info.run_id}?workflowType=machine_learning" in proc.stdout
+    # The job's run.log holds the results printed on the console; the name carries no path.
+    result = [line for line in proc.stdout.splitlines() if line.startswith("plan/mean_episode_reward")]
+    assert result and result[0] in (runner.tmp / "outputs" / "run.log").read_text()
+    assert run.info.run_name == f"env={env} scale=smoke"
     assert run.info.status == "FINISHED"
     m, tags, params = run.data.metrics, run.data.tags, run.data.params
     for key in (

@@ -89,7 +89,11 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
     from opi_runner.pipeline.pipeline import run_pipeline
 
     log.info(
-        "job %s: env=%s classifier=%s seed=%s", runtime["name"], run_cfg.env.name, run_cfg.classifier.name, run_cfg.seed
+        "%s: env=%s classifier=%s seed=%s",
+        _label(runtime["name"]),
+        run_cfg.env.name,
+        run_cfg.classifier.name,
+        run_cfg.seed,
     )
     if not runtime["multirun"]:  # a sweep does this once, in the launching process
         liveness.clean_stale_temporaries(run_cfg.cache_dir)
@@ -154,6 +158,11 @@ def _record_failed(cfg: DictConfig, runtime: dict[str, Any], error: str) -> None
         log.warning("could not record the failed job in MLflow: %s", exc)
 
 
+def _label(name: str) -> str:
+    """``job ta=0 tc=0.9`` in a sweep, ``job`` for a run without overrides."""
+    return "job" if name == "default" else f"job {name}"
+
+
 def _ui_hint(uri: str) -> str:
     """How to open the UI over this store."""
     from opi_runner.pipeline.paths import project_root
@@ -168,7 +177,7 @@ def _report(
 ) -> None:
     """Log the result (console and the job's run.log) and where to look at it."""
     lines = [f"{k:36s} {int(v) if float(v).is_integer() else round(v, 4)}" for k, v in sorted(summary.items())]
-    head = f"opi-runner {name}: env={cfg.env.name} classifier={cfg.classifier.name} seed={cfg.seed}"
+    head = f"opi-runner {_label(name)}: env={cfg.env.name} classifier={cfg.classifier.name} seed={cfg.seed}"
     where = [
         f"MLflow run {run_id} (experiment {experiment_id}) in {uri}",
         f"  look at it: {_ui_hint(uri)}, then {sweep.ui_link(experiment_id, str(run_id))}",

@@ -79,7 +79,7 @@ def varying_keys(grid: Sequence[Sequence[str]]) -> list[str]:
         for override in job:
             key, value = split_override(override)
             values.setdefault(key, set()).add(value)
-    return [k for k, v in values.items() if len(v) > 1 or any(len(job) != len(grid[0]) for job in grid)]
+    return [k for k, v in values.items() if len(v) > 1]
 
 
 def run_name(overrides: Sequence[str], varying: Sequence[str] | None = None) -> str:
@@ -246,6 +246,7 @@ class OpiSweeper(Sweeper):
         self.hydra_context: Any = None
         self.config: Any = None
         self.launcher: Any = None
+        self._experiments: dict[tuple[str, str], str] = {}
 
     def setup(self, *, hydra_context: Any, task_function: Any, config: Any) -> None:
         from hydra.core.plugins import Plugins
@@ -269,6 +270,9 @@ class OpiSweeper(Sweeper):
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         varying = varying_keys(grid)
         points = [self._check(job, run_name(job, varying)) for job in grid]
+        from hydra.core.hydra_config import HydraConfig
+
+        HydraConfig.instance().set_config(self.config)  # _check set each point's in turn
 
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(self.config, sweep_dir / "multirun.yaml")
@@ -280,6 +284,14 @@ class OpiSweeper(Sweeper):
         finally:
             log.removeHandler(handler)
             handler.close()
+
+    def _experiment(self, uri: str, artifact_root: str, name: str) -> str:
+        """The experiment's id, set up once per sweep and store."""
+        from opi_runner.pipeline import tracking
+
+        if (uri, name) not in self._experiments:
+            self._experiments[(uri, name)] = tracking.setup_experiment(uri, artifact_root, name)
+        return self._experiments[(uri, name)]
 
     def _known_keys(self) -> list[str]:
         """Every key of the composed config (what an unknown key may have meant)."""
@@ -332,10 +344,10 @@ class OpiSweeper(Sweeper):
         for cache_dir in sorted({p.cache_dir for p in points}):
             liveness.clean_stale_temporaries(cache_dir)
         if uri:
-            experiment_id = _experiment(uri, str(t.artifact_root), str(t.experiment))
+            experiment_id = self._experiment(uri, str(t.artifact_root), str(t.experiment))
             for p in points:
                 if p.uri:
-                    p.experiment_id = _experiment(p.uri, p.artifact_root, p.experiment)
+                    p.experiment_id = self._experiment(p.uri, p.artifact_root, p.experiment)
             for store in sorted({(p.uri, p.experiment_id) for p in points if p.uri}):
                 tracking.reap_stale_runs(*store)
             done = {s: tracking.finished_by_hash(*s) for s in {(p.uri, p.experiment_id) for p in points if p.uri}}
@@ -369,7 +381,7 @@ class OpiSweeper(Sweeper):
             interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
             liveness.end_descendants()
         self._collect(points, pending, returns, parent, interrupted)
-        status = self._finish(points, parent, experiment_id, interrupted)
+        self._finish(points, parent, experiment_id, interrupted)
         if interrupted:
             print(f"error: the sweep was interrupted ({interrupted}); its parent run ended KILLED", file=sys.stderr)
             # Told to stop: no exit handlers (the launcher's pools would wait on their dead
@@ -384,7 +396,6 @@ class OpiSweeper(Sweeper):
             for p in failed:
                 print(f"  {p.name}: {(p.error or p.status).splitlines()[0].removeprefix('error: ')}", file=sys.stderr)
             raise SystemExit(1)
-        assert status == "FINISHED" or parent is None
         return returns
 
     def _launch(self, pending: list[GridPoint], parent: str | None) -> list:
@@ -468,18 +479,6 @@ class OpiSweeper(Sweeper):
         tracking.finish_parent_run(uri, parent, status)
         log.info("MLflow parent run %s ended %s; look at it: %s", parent, status, ui_link(str(experiment_id), parent))
         return status
-
-
-_EXPERIMENTS: dict[tuple[str, str], str] = {}
-
-
-def _experiment(uri: str, artifact_root: str, name: str) -> str:
-    """The experiment's id, set up once per sweep and store."""
-    from opi_runner.pipeline import tracking
-
-    if (uri, name) not in _EXPERIMENTS:
-        _EXPERIMENTS[(uri, name)] = tracking.setup_experiment(uri, artifact_root, name)
-    return _EXPERIMENTS[(uri, name)]
 
 
 def _refuse(message: str) -> None:

@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Screenshots of the MLflow UI in headless Chromium (the README's docs/img/ pictures).
+
+Drives Chromium over the DevTools protocol (aiohttp comes with MLflow): opens each page in a
+fresh profile, as a new user would, optionally clicks elements (expand a parent run, close the
+assistant panel), then saves a PNG.
+
+    .venv/bin/mlflow ui --backend-store-uri sqlite:///$PWD/mlflow.db --port 5055 &
+    .venv/bin/python scripts/mlflow_screenshots.py --port 5055 \\
+        'runs.png=#/experiments/1/runs?workflowType=machine_learning' --click '[aria-label="Expand"]'
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import aiohttp
+
+CLOSE_ASSISTANT = "button[aria-label='Close'], button[aria-label='Close assistant']"
+
+
+async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: float) -> None:
+    async with aiohttp.ClientSession() as session, session.ws_connect(ws_url, max_msg_size=0) as ws:
+        ids = iter(range(1, 10_000))
+
+        async def call(method: str, **params):
+            msg_id = next(ids)
+            await ws.send_str(json.dumps({"id": msg_id, "method": method, "params": params}))
+            async for msg in ws:
+                data = json.loads(msg.data)
+                if data.get("id") == msg_id:
+                    return data.get("result", {})
+            raise RuntimeError("DevTools connection closed")
+
+        await call("Page.enable")
+        await call("Page.navigate", url=url)
+        await asyncio.sleep(settle)
+        for selector in clicks:
+            if selector.startswith("text="):  # the innermost element showing exactly this text
+                js = (
+                    "Array.from(document.querySelectorAll('*')).filter(e => e.children.length === 0 && "
+                    f"e.textContent.trim() === {json.dumps(selector[5:])}).forEach(e => e.click())"
+                )
+            else:
+                js = f"Array.from(document.querySelectorAll({json.dumps(selector)})).forEach(e => e.click())"
+            await call("Runtime.evaluate", expression=js)
+            await asyncio.sleep(2)
+        shot = await call("Page.captureScreenshot", format="png")
+        out.write_bytes(base64.b64decode(shot["data"]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("pages", nargs="+", help="OUT.png=#/route (a page of the UI)")
+    parser.add_argument("--port", type=int, default=5055, help="the running `mlflow ui`")
+    parser.add_argument(
+        "--click", action="append", default=[], help="CSS selector (or text=LABEL) to click before the shot, in order"
+    )
+    parser.add_argument("--size", default="1600,900")
+    parser.add_argument("--settle", type=float, default=12.0, help="seconds for the page to load")
+    args = parser.parse_args()
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser") or "chromium"
+    for page in args.pages:
+        out, _, route = page.partition("=")
+        with tempfile.TemporaryDirectory() as profile:
+            proc = subprocess.Popen(
+                [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                 f"--user-data-dir={profile}", f"--window-size={args.size}", "--remote-debugging-port=9333",
+                 "about:blank"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            try:
+                ws_url = asyncio.run(_target(9333))
+                url = f"http://127.0.0.1:{args.port}/{route}"
+                asyncio.run(_shoot(ws_url, url, Path(out), [*args.click, CLOSE_ASSISTANT], args.settle))
+                print(f"{out}: {url}")
+            finally:
+                proc.terminate()
+                proc.wait(timeout=30)
+
+
+async def _target(port: int) -> str:
+    """The DevTools websocket of Chromium's first page (retried while it starts)."""
+    deadline = time.time() + 60
+    async with aiohttp.ClientSession() as session:
+        while True:
+            try:
+                async with session.get(f"http://127.0.0.1:{port}/json") as resp:
+                    pages = [t for t in await resp.json() if t.get("type") == "page"]
+                    if pages:
+                        return pages[0]["webSocketDebuggerUrl"]
+            except aiohttp.ClientError:
+                if time.time() > deadline:
+                    raise
+            await asyncio.sleep(0.5)
+
+
+if __name__ == "__main__":
+    main()
