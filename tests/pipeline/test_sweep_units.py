@@ -1,4 +1,4 @@
-"""Sweep bookkeeping without running a sweep: names, errors, stale runs and leftovers."""
+"""Sweep bookkeeping without running a sweep: names, errors, identity, stale runs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,6 @@ import socket
 import subprocess
 import sys
 import time
-
-import pytest
 
 from opi_runner.pipeline import liveness, sweep, tracking
 
@@ -88,27 +86,3 @@ def test_stale_runs_are_marked_killed(tmp_path) -> None:
     status = {name: client.get_run(i).info.status for name, i in ids.items()}
     assert status == {"dead": "KILLED", "alive": "RUNNING", "silent": "KILLED", "beating": "RUNNING"}
     assert "died" in client.get_run(ids["dead"]).data.tags[tracking.ERROR_TAG]
-
-
-def test_leftover_cache_temporaries_of_dead_jobs_are_removed(tmp_path) -> None:
-    from opi_runner.pipeline.cache import StageCache
-
-    here = socket.gethostname()
-    dead = tmp_path / f".tmp-partition-0123456789abcdef-{_dead_pid()}@{here}-deadbeef"
-    live = tmp_path / f".tmp-partition-0123456789abcdef-{os.getpid()}@{here}-cafef00d"
-    other = tmp_path / ".tmp-collect-0123456789abcdef-1@another-host-0badf00d"
-    for path in (dead, live, other):
-        path.mkdir()
-    assert liveness.clean_stale_temporaries(tmp_path) == [dead]
-    assert live.exists() and other.exists() and not dead.exists()
-
-    # The cache names its temporaries so: a compute that dies leaves a removable one.
-    seen = []
-
-    def compute(out):
-        seen.append(out.name)
-        raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        StageCache(tmp_path).get_or_compute("plan-0123456789abcdef", compute)
-    assert f"-{os.getpid()}@{here}-" in seen[0]

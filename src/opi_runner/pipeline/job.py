@@ -11,7 +11,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from opi_runner.pipeline import liveness, sweep, tracking
+from opi_runner.pipeline import sweep, tracking
+from opi_runner.pipeline.cache import StageCache
 from opi_runner.pipeline.paths import project_root
 from opi_runner.pipeline.schema import ConfigError, RunConfig, validate
 
@@ -96,7 +97,7 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         run_cfg.seed,
     )
     if not runtime["multirun"]:  # a sweep does this once, in the launching process
-        liveness.clean_stale_temporaries(run_cfg.cache_dir)
+        StageCache(run_cfg.cache_dir).remove_stale_temp_dirs()
     if not run_cfg.tracking.enabled:
         return run_pipeline(run_cfg, tracking.NullTracker(), runtime["output_dir"])
 

@@ -1,9 +1,9 @@
 """Who owns a run or a cache temporary, and whether that owner still lives.
 
-A job that dies by SIGKILL (OOM killer, ``kill -9``, a lost node) cannot end its MLflow run or
-remove its half-written cache directory. So every run records its process id and host when it
-opens and refreshes a heartbeat tag while it lives, and every cache temporary carries its
-owner in its name; the next sweep or job can then tell a dead owner from a live one.
+A job that dies by SIGKILL (OOM killer, ``kill -9``, a lost node) cannot end its MLflow run.
+So every run records its process id and host when it opens and refreshes a heartbeat tag
+while it lives; the next sweep or job can then tell a dead owner from a live one (the stage
+cache does the same for its temporaries: ``StageCache.remove_stale_temp_dirs``).
 No psutil: ``/proc`` and ``os.kill(pid, 0)`` are enough on Linux, where the project runs.
 """
 
@@ -12,8 +12,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import re
-import shutil
 import signal
 import socket
 import threading
@@ -31,9 +29,6 @@ HEARTBEAT_SECONDS = 60.0
 # beats, so a loaded machine or a briefly locked sqlite store does not look like a death.
 STALE_SECONDS = 600.0
 
-# `.tmp-<stage>-<16 hex>-<pid>@<host>-<8 hex>` (see StageCache.get_or_compute).
-_TMP = re.compile(r"^\.tmp-.+-(?P<pid>\d+)@(?P<host>.+)-[0-9a-f]{8}$")
-
 
 LAUNCHER_ENV = "OPI_LAUNCHER_PID"
 
@@ -50,11 +45,6 @@ def is_launcher() -> bool:
 
 def host() -> str:
     return socket.gethostname()
-
-
-def owner() -> str:
-    """``pid@host`` of this process, as cache temporaries spell their owner."""
-    return f"{os.getpid()}@{host()}"
 
 
 def pid_alive(pid: int) -> bool:
@@ -77,20 +67,6 @@ def owner_dead(pid: int, hostname: str) -> bool | None:
     if hostname != host():
         return None
     return not pid_alive(pid)
-
-
-def clean_stale_temporaries(root: str | os.PathLike[str]) -> list[Path]:
-    """Remove the cache temporaries (``.tmp-*``) whose owner process died on this host."""
-    removed = []
-    with contextlib.suppress(OSError):
-        for path in Path(root).iterdir():
-            match = _TMP.match(path.name)
-            if match and owner_dead(int(match["pid"]), match["host"]):
-                shutil.rmtree(path, ignore_errors=True)
-                removed.append(path)
-    if removed:
-        log.warning("removed %d leftover cache temporaries of dead jobs in %s", len(removed), root)
-    return removed
 
 
 def descendants(pid: int | None = None) -> list[int]:

@@ -335,6 +335,7 @@ class OpiSweeper(Sweeper):
 
     def _run(self, points: list[GridPoint], varying: list[str], sweep_dir: Path) -> Any:
         from opi_runner.pipeline import liveness, tracking
+        from opi_runner.pipeline.cache import StageCache
         from opi_runner.pipeline.paths import project_root
 
         assert self.config is not None and self.launcher is not None
@@ -342,7 +343,7 @@ class OpiSweeper(Sweeper):
         uri = str(t.uri) if t.enabled else None
         parent = experiment_id = None
         for cache_dir in sorted({p.cache_dir for p in points}):
-            liveness.clean_stale_temporaries(cache_dir)
+            StageCache(cache_dir).remove_stale_temp_dirs()
         if uri:
             experiment_id = self._experiment(uri, str(t.artifact_root), str(t.experiment))
             for p in points:
