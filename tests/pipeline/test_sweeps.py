@@ -49,6 +49,10 @@ def test_failing_job_does_not_stop_its_siblings(runner) -> None:
     runner(*BLOCKS, "seed=1", "stages=[collect]")
     (dataset,) = (runner.tmp / "cache").glob("collect-*/dataset.npz")
     dataset.write_bytes(b"not a zip file")
+    # Re-sealed, so the cache's integrity check passes and the job fails reading it, in its run.
+    from opi_runner.pipeline.cache import write_manifest
+
+    write_manifest(dataset.parent, dataset.parent.name)
     proc = runner("-m", *BLOCKS, "seed=0,1,2", check=False)
     assert proc.returncode != 0
     kids = {k.data.params["seed"]: k for k in children(runner.runs())}
