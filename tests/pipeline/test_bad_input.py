@@ -38,11 +38,7 @@ CASES = [
     (["classifier=svm"], "Available options in 'classifier'"),
     (["thresholds.ta=[1"], "cannot parse 'thresholds.ta=[1'"),
     (["thresholds.ta=0,5"], "lists several values: sweep them with -m"),
-    # sweeps: every swept value is checked before a job starts
-    (["-m", "thresholds.ta=0,5", "tc=0.0,0.9"], "did you mean thresholds.tc?"),
-    (["-m", "thresholds.tc=0.0,1.5,0.9"], "thresholds.tc=1.5 is not allowed; it must be in [0, 1]"),
-    (["-m", "env=blocksworld,grid_pucks"], "'env/blocksworld'"),
-    (["-m", "seed=0,-1,2"], "seed=-1 is not allowed"),
+    # (sweeps: the opi sweeper's checks, tests/pipeline/test_sweeps.py)
     # ranges, each named by its full key (the dataclass's own check)
     (["thresholds.tc=1.5"], "thresholds.tc=1.5 is not allowed; it must be in [0, 1]"),
     (["thresholds.tc=-0.1"], "thresholds.tc=-0.1"),
@@ -188,7 +184,7 @@ def run_py(tmp: Path, *overrides: str) -> subprocess.CompletedProcess:
         (["seed=-1"], "seed=-1"),
         (["stages=[]"], "stages=[]"),
         (["cache_dir=/proc/nope/cache"], "cache_dir="),
-        (["-m", "thresholds.tc=0.0,1.5,0.9"], "thresholds.tc=1.5"),
+        (["collect.dqn.gamma=1.5"], "collect.dqn.gamma=1.5"),
     ],
     ids=lambda v: v if isinstance(v, str) else " ".join(v),
 )

@@ -83,54 +83,29 @@ def compose_checked(overrides: Sequence[str]) -> RunConfig:
     return load_config(cfg)
 
 
-def _job_overrides(overrides: Sequence[str], multirun: bool) -> list[list[str]]:
-    """The override lists to check: the command's own, or for a sweep each swept value once
-    (the other swept keys at their first value), so a bad value anywhere in a grid is found
-    before any job starts."""
+def check_overrides(argv: Sequence[str]) -> list[RunConfig]:
+    """Compose and validate a single run's job before Hydra starts (no MLflow run, no
+    compute). A sweep (``-m``) is checked by the opi sweeper (:mod:`opi_runner.pipeline.sweep`),
+    which records refused grid points as FAILED children; Hydra's own flags (``--help``,
+    ``--cfg``, ``-cn``) are left to Hydra.
+
+    :return: the checked config, or nothing when the command is not a single run.
+    :raises ConfigError: naming the key and what is allowed.
+    """
+    if any(a.startswith("-") for a in argv):
+        return []
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
     parser = OverridesParser.create()
-    parsed = []
-    for arg in overrides:
+    for arg in argv:
         try:
-            parsed.append(parser.parse_override(arg))
+            override = parser.parse_override(arg)
         except HydraException as exc:
             raise ConfigError(f"cannot parse {arg!r}: {_first_line(str(exc))}") from None
-    values: list[list[str]] = []
-    for override in parsed:
         if override.is_sweep_override():
-            if not multirun:
-                raise ConfigError(
-                    f"{override.input_line} lists several values: sweep them with -m, or write a list as [a,b]"
-                )
-            try:
-                swept = list(override.sweep_string_iterator())
-            except Exception:  # noqa: BLE001 - glob() needs Hydra's config loader: the job checks it
-                swept = []
-            values.append([f"{override.get_key_element()}={v}" for v in swept])
-        else:
-            values.append([override.input_line])
-    swept = [v for v in values if v]
-    first = [v[0] for v in swept]
-    jobs = [first]
-    for i, options in enumerate(swept):
-        jobs += [first[:i] + [option] + first[i + 1 :] for option in options[1:]]
-    return jobs
-
-
-def check_overrides(argv: Sequence[str]) -> list[RunConfig]:
-    """Compose and validate the command's job(s) before Hydra starts (no MLflow run, no
-    compute); Hydra's own flags (``--help``, ``--cfg``, ``-cn``) are left to Hydra.
-
-    :return: the configs checked (the first is a single run's).
-    :raises ConfigError: naming the key and what is allowed.
-    """
-    flags = [a for a in argv if a.startswith("-")]
-    if any(f not in ("-m", "--multirun") for f in flags):
-        return []
-    overrides = [a for a in argv if not a.startswith("-")]
-    return [compose_checked(job) for job in _job_overrides(overrides, multirun=bool(flags))]
+            raise ConfigError(f"{arg} lists several values: sweep them with -m, or write a list as [a,b]")
+    return [compose_checked(argv)]
 
 
 def check_argv(argv: Sequence[str]) -> None:
