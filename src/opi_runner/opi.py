@@ -8,6 +8,33 @@ block by "next state in state block c" for every state block c (Algorithms 2 and
 
 A key is a row of a boolean membership matrix over the blocks plus one goal column, so any
 number of blocks works (no bit masks); ``np.unique`` over key rows gives the state blocks.
+
+Stochastic dynamics (beyond the paper, ``OPIConfig.split="test"``). The paper's split
+(``split="exact"``) assumes determinism: under noise one state-action pair lands in several
+next-state blocks, and splitting by "next state in block c" tears the pair's transitions apart.
+The test split instead treats a block's *members*, its transitions grouped by their
+(state, action) pair, as samples of each member's distribution over (reward, next state
+block), and splits a block only where a G-test of homogeneity (the likelihood-ratio test of
+"every member has the same distribution", ``scipy.stats.chi2_contingency`` with
+``lambda_="log-likelihood"``) rejects at level ``alpha``. It then splits the block in two
+at the threshold on one category's per-member frequency that best separates its members (the
+largest 2x2 G statistic), with T_a still requiring both parts to hold more than ``ta``
+transitions; each part is tested again in the next round. It starts from one block, not one
+block per reward, since the reward of a pair can depend on its outcome (a failed move into the
+goal pays -1): rewards are part of the compared outcome. The G-test is chosen because it is the
+likelihood-ratio test for exactly this multinomial homogeneity question, so its statistic adds
+up over categories and blocks and it needs no per-category tuning; Fisher's exact test does not
+scale to tables of hundreds of members, and the chi-squared approximation that both tests share
+is kept honest by a small ``alpha`` (default 1e-3: true differences in these worlds give
+p-values below 1e-10 at a few dozen samples per pair).
+
+What the test split does not do: where pairs never repeat (the continuous pucks world, whose
+every observation is new), every member is a single transition, the homogeneity test has as
+many free parameters as samples and cannot tell noise from structure, so blocks are not split
+beyond what the test finds among single samples (in practice: hardly at all). There the
+paper's rule (``split="exact"``) with T_a is the method; learning approximate homomorphisms
+from non-repeating pairs would need a similarity between pairs (the classifier's), which the
+test does not use.
 """
 
 from __future__ import annotations
@@ -19,13 +46,17 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from scipy.stats import chi2
 from tqdm.auto import tqdm
 
+from opi_runner.arrays import unique_rows
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.experience import TransitionStore
-from opi_runner.spaces_util import Observations, obs_len, obs_take
+from opi_runner.spaces_util import Observations, obs_len, obs_rows, obs_take
 
 TaCounts = Literal["all", "confident"]
+SplitRule = Literal["exact", "test"]
+__all__ = ["OPIConfig", "OPIResult", "online_partition_iteration", "project_states", "unique_rows"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +74,10 @@ class OPIConfig:
         wording); ``"confident"`` counts only transitions whose next-state confidence (the
         minimum over actions of the max class probability) is >= ``tc`` (the reference).
     :param projection_batch_size: states per ``predict_all_actions`` call.
+    :param split: ``"exact"``: the paper's split by next state block (deterministic MDPs);
+        ``"test"``: split a block only where a G-test says its members' (reward, next state
+        block) distributions differ (stochastic MDPs; see the module docstring).
+    :param alpha: level of the G-test of ``split="test"``, in (0, 1).
     """
 
     ta: int = 0
@@ -51,6 +86,8 @@ class OPIConfig:
     max_iterations: int = 50
     ta_counts: TaCounts = "all"
     projection_batch_size: int = 256
+    split: SplitRule = "exact"
+    alpha: float = 1e-3
 
     def __post_init__(self) -> None:
         if isinstance(self.ta, bool) or not isinstance(self.ta, (int, np.integer)) or self.ta < 0:
@@ -65,6 +102,10 @@ class OPIConfig:
             raise ValueError(f"ta_counts must be 'all' or 'confident', got {self.ta_counts!r}")
         if self.projection_batch_size < 1:
             raise ValueError(f"projection_batch_size must be >= 1, got {self.projection_batch_size}")
+        if self.split not in ("exact", "test"):
+            raise ValueError(f"split must be 'exact' or 'test', got {self.split!r}")
+        if isinstance(self.alpha, bool) or not isinstance(self.alpha, (int, float)) or not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha must be a number in (0, 1), got {self.alpha!r}")
 
 
 @dataclass
@@ -88,6 +129,7 @@ class OPIResult:
         the classifier's metrics, splits (blocks added by that round), seconds.
     :ivar converged: True when the partition stopped changing (not stopped by a cap).
     :ivar stop_reason: ``"converged"``, ``"max_blocks"`` or ``"max_iterations"``.
+    :ivar split: the split rule that found the partition (``OPIConfig.split``).
     """
 
     block_labels: np.ndarray
@@ -102,6 +144,7 @@ class OPIResult:
     trace: list[dict[str, Any]] = field(default_factory=list)
     converged: bool = True
     stop_reason: str = "converged"
+    split: str = "exact"
 
     @property
     def num_state_blocks(self) -> int:
@@ -138,25 +181,6 @@ def project_states(
         membership[rows[keep], blocks[keep]] = True
         confidence[begin:end] = conf.min(axis=1)
     return membership, confidence
-
-
-def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(rows, axis=0, return_inverse=True)`` for a 2-D bool array, in the same
-    lexicographic order, via packed bits and ``lexsort`` (much faster for many rows)."""
-    rows = np.asarray(rows, dtype=bool)
-    n, width = rows.shape
-    if n == 0:
-        return rows.copy(), np.zeros(0, dtype=np.int64)
-    packed = np.packbits(rows, axis=1)  # first column = most significant bit: order kept
-    order = np.lexsort(packed.T[::-1])
-    sorted_rows = packed[order]
-    new = np.ones(n, dtype=bool)
-    new[1:] = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
-    group = np.cumsum(new) - 1
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = group
-    table = np.unpackbits(sorted_rows[new], axis=1, count=width).astype(bool)
-    return table, inverse
 
 
 def _key_rows(membership: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -200,6 +224,117 @@ def _split_round(
     return labels, num_blocks
 
 
+def g_test(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """G-test of homogeneity of a stack of contingency tables.
+
+    :param counts: ``(..., r, k)`` counts: r samples (rows) over k outcomes.
+    :return: ``(G, p)`` per table: the likelihood-ratio statistic ``2 sum O log(O / E)`` and
+        its chi-squared p-value with ``(r' - 1)(k' - 1)`` degrees of freedom over the rows and
+        columns that are not empty (p = 1 without any). The same statistic and p-value as
+        ``scipy.stats.chi2_contingency(table, correction=False, lambda_="log-likelihood")``,
+        for many tables at once.
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    rows = counts.sum(axis=-1, keepdims=True)
+    cols = counts.sum(axis=-2, keepdims=True)
+    total = rows.sum(axis=-2, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = rows * cols / total
+        g = 2.0 * np.where(counts > 0, counts * np.log(counts / expected), 0.0).sum(axis=(-2, -1))
+    df = ((rows[..., 0] > 0).sum(axis=-1) - 1) * ((cols[..., 0, :] > 0).sum(axis=-1) - 1)
+    p = np.where(df > 0, chi2.sf(g, np.maximum(df, 1)), 1.0)
+    return g, p
+
+
+def _cluster_members(table: np.ndarray, level: float) -> np.ndarray:
+    """Group the members (rows of a members x outcomes count ``table``) into clusters of
+    homogeneous outcome distributions; returns the cluster of every member.
+
+    Members are taken in decreasing order of their sample counts (the best estimated first);
+    each joins the cluster whose pooled counts its own counts fit best (the largest G-test
+    p-value) when that p-value is at least ``level``, else it opens a new cluster. Then the
+    two clusters most alike are merged while their G-test does not reject at ``level`` (so a
+    member that opened a cluster by chance rejoins its peers).
+    """
+    m, k = table.shape
+    order = np.argsort(-table.sum(axis=1), kind="stable")
+    pooled = np.zeros((0, k))
+    cluster = np.empty(m, dtype=np.int64)
+    for i in order:
+        row = table[i]
+        if len(pooled):
+            _, p = g_test(np.stack([np.broadcast_to(row, pooled.shape), pooled], axis=1))
+            best = int(np.argmax(p))
+            if p[best] >= level:
+                cluster[i] = best
+                pooled[best] += row
+                continue
+        cluster[i] = len(pooled)
+        pooled = np.vstack([pooled, row])
+    while len(pooled) > 1:
+        a, b = np.triu_indices(len(pooled), 1)
+        _, p = g_test(np.stack([pooled[a], pooled[b]], axis=1))
+        best = int(np.argmax(p))
+        if p[best] < level:
+            break
+        keep, drop = int(a[best]), int(b[best])
+        pooled[keep] += pooled[drop]
+        pooled = np.delete(pooled, drop, axis=0)
+        cluster[cluster == drop] = keep
+        cluster[cluster > drop] -= 1
+    return cluster
+
+
+def _test_split_round(
+    labels: np.ndarray,
+    num_blocks: int,
+    members: np.ndarray,
+    outcomes: np.ndarray,
+    counted: np.ndarray,
+    ta: int,
+    alpha: float,
+    max_blocks: int,
+) -> tuple[np.ndarray, int]:
+    """Split every block whose members' outcome distributions differ (``split="test"``).
+
+    :param members: ``(n,)`` member id (distinct state-action pair) of every transition.
+    :param outcomes: ``(n,)`` outcome id (reward, next state key) of every transition.
+    A block's members, counted on its counted transitions, are grouped by
+    :func:`_cluster_members` at level ``alpha / members`` (Bonferroni over the block's members,
+    so ``alpha`` bounds the chance that a homogeneous block is split in a round). The largest
+    cluster keeps the block's id; every other cluster that holds more than ``ta`` counted
+    transitions becomes a new block (T_a), smaller ones stay in the block. Stops at ``max_blocks``.
+    """
+    new_labels = labels.copy()
+    for b in range(num_blocks):
+        if num_blocks >= max_blocks:
+            break
+        rows = np.flatnonzero((labels == b) & counted)
+        member_ids, member_of = np.unique(members[rows], return_inverse=True)
+        _, outcome_of = np.unique(outcomes[rows], return_inverse=True)
+        m, k = len(member_ids), int(outcome_of.max(initial=-1)) + 1
+        if m < 2 or k < 2:
+            continue
+        table = np.bincount(member_of * k + outcome_of, minlength=m * k).reshape(m, k).astype(np.float64)
+        cluster = _cluster_members(table, alpha / m)
+        sizes = np.bincount(cluster, weights=table.sum(axis=1))
+        for c in np.argsort(-sizes, kind="stable")[1:]:
+            if sizes[c] <= ta or num_blocks >= max_blocks:
+                continue
+            # Every transition of the cluster's members moves, counted or not: a member stays whole.
+            move = (labels == b) & np.isin(members, member_ids[cluster == c])
+            new_labels[move] = num_blocks
+            num_blocks += 1
+    return new_labels, num_blocks
+
+
+def pair_members(store: TransitionStore) -> np.ndarray:
+    """``(n,)`` int64 id of every transition's distinct (state, action) pair: the members
+    whose outcome distributions ``split="test"`` compares."""
+    rows = np.concatenate([obs_rows(store.observations), store.actions.astype(np.float32)[:, None]], axis=1)
+    return unique_rows(rows)[1]
+
+
 def _iteration_seed(seed: int, iteration: int) -> int:
     return int(np.random.SeedSequence([seed, iteration]).generate_state(1)[0])
 
@@ -233,12 +368,17 @@ def online_partition_iteration(
             f"online_partition_iteration: no rewarded transition (every one of the {n} rewards is "
             f"{reward_values[0]:g} and none terminates); collect more experience"
         )
-    if len(reward_values) > config.max_blocks:
+    if config.split == "exact" and len(reward_values) > config.max_blocks:
         raise ValueError(
             f"online_partition_iteration: the dataset has {len(reward_values)} distinct rewards, "
             f"more than max_blocks={config.max_blocks}"
         )
-    num_blocks = len(reward_values)
+    reward_ids = labels
+    if config.split == "test":
+        # One block to start: rewards are outcomes compared by the test (module docstring).
+        labels = np.zeros(n, dtype=np.int64)
+        members = pair_members(store)
+    num_blocks = int(labels.max()) + 1
     live = np.flatnonzero(~goal)
 
     trace: list[dict[str, Any]] = []
@@ -267,9 +407,15 @@ def online_partition_iteration(
             trace.append(entry)
             break
         counted = np.ones(n, dtype=bool) if config.ta_counts == "all" else next_conf >= config.tc
-        new_labels, new_num = _split_round(
-            labels, num_blocks, next_keys, len(key_table), counted, config.ta, config.max_blocks
-        )
+        if config.split == "test":
+            outcomes = reward_ids * len(key_table) + next_keys
+            new_labels, new_num = _test_split_round(
+                labels, num_blocks, members, outcomes, counted, config.ta, config.alpha, config.max_blocks
+            )
+        else:
+            new_labels, new_num = _split_round(
+                labels, num_blocks, next_keys, len(key_table), counted, config.ta, config.max_blocks
+            )
         entry.update(splits=new_num - num_blocks, seconds=time.perf_counter() - started)
         trace.append(entry)
         bar.update(1)
@@ -297,8 +443,12 @@ def online_partition_iteration(
     start_keys = np.full(n, -1, dtype=np.int64)
     start_keys[starts] = key_ids[n:]
     goal_rows = np.flatnonzero(key_table[:, -1])
-    block_rewards = np.empty(num_blocks)
-    block_rewards[labels] = store.rewards  # every block holds one reward value
+    if config.split == "test":  # the estimated expected reward of each block
+        block_rewards = np.bincount(labels, weights=store.rewards.astype(np.float64), minlength=num_blocks)
+        block_rewards /= np.maximum(np.bincount(labels, minlength=num_blocks), 1)
+    else:
+        block_rewards = np.empty(num_blocks)
+        block_rewards[labels] = store.rewards  # every block holds one reward value
     return OPIResult(
         block_labels=labels,
         num_blocks=num_blocks,
@@ -312,4 +462,5 @@ def online_partition_iteration(
         trace=trace,
         converged=stop_reason == "converged",
         stop_reason=stop_reason,
+        split=config.split,
     )

@@ -6,6 +6,11 @@ included; the abstract actions of a state are the blocks in its key; block ``b``
 the key most of its transitions' next states have (majority vote: OPI assumes determinism)
 and pays the block's reward; the goal is absorbing. ``Q(b) = R(b) + gamma * V(next(b))``
 depends only on the block, so a state whose key never appeared in the data can still act.
+
+For stochastic dynamics (beyond the paper; OPI with ``split="test"``) the quotient MDP is
+probabilistic instead: ``P(k | b)`` is the fraction of block ``b``'s transitions whose next
+state has key ``k`` (the maximum-likelihood estimate from counts), ``R(b)`` the block's mean
+reward, and ``Q(b) = R(b) + gamma * sum_k P(k | b) V(k)``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from opi_runner.checks import episode_success
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.opi import OPIResult
 
@@ -32,6 +38,9 @@ class QuotientMDP:
     :param block_rewards: ``(K,)`` reward of each block.
     :param goal_state: id of the absorbing goal state, -1 when there is none.
     :param start_states: ids of the abstract states episodes start in.
+    :param block_transitions: ``(K, m)`` probability of each abstract next state per block
+        (rows sum to 1): a probabilistic quotient MDP; None (default) for the deterministic
+        one of ``block_next``. With it, ``block_next`` should be each row's most likely state.
     """
 
     def __init__(
@@ -41,6 +50,7 @@ class QuotientMDP:
         block_rewards: np.ndarray,
         goal_state: int = -1,
         start_states: np.ndarray | None = None,
+        block_transitions: np.ndarray | None = None,
     ) -> None:
         self.keys = np.asarray(keys, dtype=bool)
         self.block_next = np.asarray(block_next, dtype=np.int64)
@@ -54,15 +64,34 @@ class QuotientMDP:
             raise ValueError(f"QuotientMDP: block_next must lie in [0, {m})")
         if not -1 <= self.goal_state < m:
             raise ValueError(f"QuotientMDP: goal_state must be -1 or in [0, {m}), got {goal_state}")
+        if block_transitions is not None:
+            block_transitions = np.asarray(block_transitions, dtype=np.float64)
+            if block_transitions.shape != (k, m) or not np.allclose(block_transitions.sum(axis=1), 1.0):
+                raise ValueError(f"QuotientMDP: block_transitions must be ({k}, {m}) with rows summing to 1")
+        self.block_transitions = block_transitions
         self._index = {row.tobytes(): i for i, row in enumerate(self.keys)}
 
     @classmethod
-    def from_partition(cls, result: OPIResult) -> QuotientMDP:
-        """The quotient MDP of an OPI partition (next states by majority vote per block)."""
+    def from_partition(cls, result: OPIResult, probabilistic: bool | None = None) -> QuotientMDP:
+        """The quotient MDP of an OPI partition.
+
+        :param probabilistic: estimate ``P(k | b)`` from the transition counts (stochastic
+            dynamics) instead of taking each block's majority next state; None (default):
+            probabilistic exactly when the partition was found with ``split="test"``.
+        """
         m, k = result.keys.shape
         votes = np.bincount(result.block_labels * m + result.next_keys, minlength=k * m).reshape(k, m)
         starts = np.unique(result.start_keys[result.start_keys >= 0])
-        return cls(result.keys, votes.argmax(axis=1), result.block_rewards, result.goal_key, starts)
+        if probabilistic is None:
+            probabilistic = result.split == "test"
+        transitions = votes / np.maximum(votes.sum(axis=1, keepdims=True), 1) if probabilistic else None
+        return cls(result.keys, votes.argmax(axis=1), result.block_rewards, result.goal_key, starts, transitions)
+
+    def _expected_next(self, values: np.ndarray) -> np.ndarray:
+        """``E[V(next state)]`` of every block."""
+        if self.block_transitions is None:
+            return values[self.block_next]
+        return self.block_transitions @ values
 
     # ----------------------------------------------------------------- structure
     @property
@@ -100,7 +129,7 @@ class QuotientMDP:
         for _ in range(max_iterations):
             values = self.values(q)
             values[absorbing] = 0.0
-            new = rewards + gamma * values[self.block_next]
+            new = rewards + gamma * self._expected_next(values)
             delta = np.max(np.abs(new - q), initial=0.0)
             q = new
             if delta < tol:
@@ -130,7 +159,10 @@ class QuotientMDP:
         absorbing[target_state] = True
         if self.goal_state >= 0:
             absorbing[self.goal_state] = True
-        rewards = (self.block_next == target_state).astype(np.float64)
+        if self.block_transitions is None:
+            rewards = (self.block_next == target_state).astype(np.float64)
+        else:  # the probability of stepping into the target
+            rewards = self.block_transitions[:, target_state].copy()
         return self._solve(rewards, absorbing, gamma, tol, max_iterations)
 
 
@@ -302,7 +334,7 @@ def evaluate(
             if terminated or truncated or steps >= max_steps:
                 break
         rewards[episode], lengths[episode] = total, steps
-        successes[episode] = bool(info["is_success"]) if "is_success" in info else bool(terminated and reward > 0)
+        successes[episode] = episode_success(info, terminated, reward)
     return EvaluationResult(
         mean_reward=float(rewards.mean()),
         episode_rewards=rewards,

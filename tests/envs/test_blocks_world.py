@@ -262,7 +262,7 @@ def test_bad_action():
 
 def test_exact_model_bad_input():
     with pytest.raises(ValueError, match="failure_probability"):
-        blocks_world_exact_model(0, 0, failure_probability=0.2)
+        blocks_world_exact_model(0, 0, failure_probability=1.2)
     with pytest.raises(ValueError, match="goal_height"):
         blocks_world_exact_model(0, 3)
     with pytest.raises(ValueError, match="goal_position"):

@@ -10,7 +10,7 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from opi_runner.envs.exact_model import ExactModel, from_toy_text
+from opi_runner.envs.exact_model import ExactModel, from_toy_text, stochastic_model, with_failures
 
 
 def _reachable(model: ExactModel) -> np.ndarray:
@@ -80,7 +80,7 @@ def test_frozen_lake_optimal_values_match_bfs():
 
 def test_cliff_walking():
     env = gym.make("CliffWalking-v1")
-    model = from_toy_text(env)
+    model = from_toy_text(env, reachable_only=False)
     assert model.num_states == 48 and model.num_actions == 4
     np.testing.assert_array_equal(np.flatnonzero(model.terminal), [47])  # only the goal; the cliff resets
     np.testing.assert_array_equal(model.start_states, [36])
@@ -102,6 +102,11 @@ def test_cliff_walking():
     values = model.optimal_values()
     np.testing.assert_allclose(values[reachable & live], -cost[reachable & live])
     assert values[36] == -13.0  # up, 11 x right, down
+    # By default only reachable states are kept: the 10 cliff cells are never occupied.
+    kept = from_toy_text(env)
+    assert kept.num_states == 38 == reachable.sum()
+    np.testing.assert_array_equal(kept.observations, np.flatnonzero(reachable))
+    np.testing.assert_array_equal(kept.optimal_values(), values[reachable])
 
 
 def test_taxi_reachable_part_matches_env():
@@ -109,7 +114,7 @@ def test_taxi_reachable_part_matches_env():
     whose moves into the delivered state are not flagged done there; the part reachable from
     the start states is exact."""
     env = gym.make("Taxi-v4")
-    model = from_toy_text(env)
+    model = from_toy_text(env, reachable_only=False)
     assert model.num_states == 500 and model.num_actions == 6
     np.testing.assert_array_equal(model.start_states, np.flatnonzero(env.unwrapped.initial_state_distrib))
     reachable = _reachable(model)
@@ -124,10 +129,102 @@ def test_taxi_reachable_part_matches_env():
     assert disagree and not reachable[list(disagree)].any()
 
 
-@pytest.mark.parametrize("kwargs", [{"is_slippery": True}, {}])
-def test_slippery_frozen_lake_raises(kwargs):
-    with pytest.raises(ValueError, match="deterministic"):
-        from_toy_text(gym.make("FrozenLake-v1", **kwargs))
+def test_taxi_reachable_states():
+    """From the start distribution (passenger waiting at one of 4 stands, not its destination)
+    400 live states are reachable (25 taxi cells x 4 passenger stands or in the taxi... minus the
+    100 with the passenger at its destination) plus the 4 delivered states, which are terminal."""
+    model = from_toy_text(gym.make("Taxi-v4"))
+    assert model.num_states == 404 and int(model.terminal.sum()) == 4
+    decode = gym.make("Taxi-v4").unwrapped.decode
+    _, _, passenger, destination = np.array([list(decode(int(s))) for s in model.observations]).T
+    live = ~model.terminal
+    assert np.all(passenger[live] != destination[live])
+    assert np.all(passenger[~live] == destination[~live])
+
+
+@pytest.mark.parametrize("map_name", ["4x4", "8x8"])
+def test_slippery_frozen_lake_matches_p(map_name):
+    """Slippery FrozenLake: every action goes to the intended or either perpendicular
+    direction with probability 1/3 each; outcomes into the same cell are merged."""
+    env = gym.make("FrozenLake-v1", map_name=map_name, is_slippery=True)
+    model = from_toy_text(env)
+    assert not model.is_deterministic
+    table = env.unwrapped.P
+    for s in np.flatnonzero(~model.terminal):
+        state = int(model.observations[s])
+        for a in range(4):
+            expected: dict[tuple[int, float], float] = {}
+            for p, nxt, r, _ in table[state][a]:
+                expected[nxt, r] = expected.get((nxt, r), 0.0) + p
+            got = {
+                (int(model.observations[model.next_state[s, a, b]]), float(model.reward[s, a, b])): model.probability[
+                    s, a, b
+                ]
+                for b in range(model.next_state.shape[2])
+                if model.next_state[s, a, b] >= 0
+            }
+            assert got.keys() == expected.keys()
+            for key, p in expected.items():
+                assert got[key] == pytest.approx(p)
+    np.testing.assert_allclose(model.probability[~model.terminal].sum(axis=-1), 1.0)
+
+
+def test_slippery_frozen_lake_optimal_value_by_monte_carlo():
+    """The optimal value of the start state (gamma 0.99) matches the discounted return of its
+    greedy policy measured in the env itself."""
+    env = gym.make("FrozenLake-v1", is_slippery=True)
+    model = from_toy_text(env)
+    q = model.optimal_q(gamma=0.99)
+    policy = np.zeros(16, dtype=np.int64)  # by observation
+    policy[model.observations] = q.argmax(axis=1)
+    base = env.unwrapped
+    base.reset(seed=0)
+    returns = []
+    for _ in range(1500):
+        base.reset()
+        s, total, discount = 0, 0.0, 1.0
+        for _ in range(1000):
+            s, r, terminated, _, _ = base.step(int(policy[s]))
+            total += discount * r
+            discount *= 0.99
+            if terminated:
+                break
+        returns.append(total)
+    value = model.optimal_values(gamma=0.99)[model.start_states[0]]
+    assert abs(np.mean(returns) - value) < 4 * np.std(returns) / np.sqrt(len(returns))
+
+
+def test_stochastic_model_merges_outcomes_and_stays_deterministic_without_noise():
+    obs = np.arange(3)
+    noisy = stochastic_model(obs, [[[(0.5, 1, 0.0), (0.25, 1, 0.0), (0.25, 2, 1.0)]], [[(1.0, 2, 1.0)]], None], 1, [0])
+    assert not noisy.is_deterministic
+    assert sorted(zip(noisy.next_state[0, 0], noisy.probability[0, 0])) == [(1, 0.75), (2, 0.25)]
+    assert noisy.expected_reward[0, 0] == 0.25
+    # Values: V(1) = 1, V(0) = 0.75 * V(1) + 0.25 * 1 = 1 (undiscounted).
+    np.testing.assert_allclose(noisy.optimal_values(), [1.0, 1.0, 0.0])
+    plain = stochastic_model(obs, [[[(0.5, 1, 0.0), (0.5, 1, 0.0)]], [[(1.0, 2, 1.0)]], None], 1, [0])
+    assert plain.is_deterministic and plain.next_state.shape == (3, 1)
+    np.testing.assert_array_equal(plain.next_state[:, 0], [1, 2, -1])
+
+
+def test_with_failures():
+    obs = np.arange(3)
+    model = stochastic_model(
+        obs, [[[(1.0, 1, 0.0)], [(1.0, 0, 0.0)]], [[(1.0, 2, 5.0)], [(1.0, 2, 5.0)]], None], 2, [0]
+    )
+    assert with_failures(model, 0.0, -1.0) is model
+    failing = with_failures(model, 0.2, 0.0)
+    # (0, 1) is a no-op: its failure is the same outcome, so it keeps one outcome.
+    assert {
+        (int(s), float(r)): p
+        for s, r, p in zip(*(x[0, 1] for x in (failing.next_state, failing.reward, failing.probability)))
+        if p
+    } == {(0, 0.0): 1.0}
+    outcomes = {
+        (int(s), float(r)): p
+        for s, r, p in zip(failing.next_state[1, 0], failing.reward[1, 0], failing.probability[1, 0])
+    }
+    assert outcomes == {(2, 5.0): pytest.approx(0.8), (1, 0.0): pytest.approx(0.2)}
 
 
 def test_state_index_and_bad_models():
@@ -151,3 +248,8 @@ def test_state_index_and_bad_models():
         ExactModel(**{**ok, "terminal": np.zeros(2, dtype=bool)})
     with pytest.raises(ValueError, match="share"):
         ExactModel(**{**ok, "observations": np.array([0, 1, 1])})
+    with pytest.raises(ValueError, match="sum to 1"):
+        ExactModel(
+            **{**ok, "next_state": np.zeros((3, 2, 1), np.int64), "reward": np.zeros((3, 2, 1))},
+            probability=np.full((3, 2, 1), 0.5),
+        )

@@ -26,6 +26,7 @@ from sklearn.metrics import balanced_accuracy_score
 from sklearn.model_selection import train_test_split
 from torch import nn
 
+from opi_runner.checks import check_int
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.spaces_util import Observations
 
@@ -262,13 +263,13 @@ class DRNBlockClassifier(StateActionClassifier):
         device: str = "auto",
         verbose: bool = False,
     ) -> None:
-        _check_int("filters", filters, 1)
-        _check_int("steps", steps, 1)
-        _check_int("batch_size", batch_size, 1)
-        _check_int("eval_every", eval_every, 1)
-        _check_int("predict_batch_size", predict_batch_size, 1)
+        check_int("filters", filters, 1)
+        check_int("steps", steps, 1)
+        check_int("batch_size", batch_size, 1)
+        check_int("eval_every", eval_every, 1)
+        check_int("predict_batch_size", predict_batch_size, 1)
         if train_eval_samples is not None:
-            _check_int("train_eval_samples", train_eval_samples, 1)
+            check_int("train_eval_samples", train_eval_samples, 1)
         if not learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0, got {learning_rate}")
         if not 0 <= momentum < 1:
@@ -527,11 +528,6 @@ def _balanced_accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> float:
         # Predicting a block absent from the held-out labels is a legitimate error, not a bug.
         warnings.simplefilter("ignore")
         return float(balanced_accuracy_score(y_true, y_pred))
-
-
-def _check_int(name: str, value: int, minimum: int) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
 def _resolve_device(device: str) -> torch.device:

@@ -15,23 +15,9 @@ from sklearn.base import ClassifierMixin
 from sklearn.neighbors import KNeighborsClassifier
 from sklearn.tree import DecisionTreeClassifier
 
+from opi_runner.arrays import unique_rows
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.spaces_util import Observations, obs_len, obs_rows
-
-
-def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct rows of a 2-D array and the index of each row's distinct row (``lexsort``:
-    much faster than ``np.unique(axis=0)`` on small batches of short rows)."""
-    n = len(rows)
-    if n == 0:
-        return rows, np.zeros(0, dtype=np.int64)
-    order = np.lexsort(rows.T[::-1])
-    sorted_rows = rows[order]
-    new = np.ones(n, dtype=bool)
-    new[1:] = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    return sorted_rows[new], inverse
 
 
 class TabularBlockClassifier(StateActionClassifier):
@@ -139,7 +125,7 @@ class TabularBlockClassifier(StateActionClassifier):
     def predict_all_actions(self, states: Observations) -> tuple[np.ndarray, np.ndarray]:
         a = self._num_actions
         # Tabular datasets repeat states a lot: score each distinct state once.
-        distinct, inverse = _unique_rows(self.state_features(states))
+        distinct, inverse = unique_rows(self.state_features(states))
         m = len(distinct)
         # Row i * A + j is (state i, action j): all m * A pairs in one call.
         x = np.concatenate([np.repeat(distinct, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (m, 1))], axis=1)

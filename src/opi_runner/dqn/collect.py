@@ -24,6 +24,7 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 
+from opi_runner.checks import episode_success
 from opi_runner.dqn.policy import ConvLayers, FCNDQNPolicy, conv_layers_with_output_stride, validate_conv_layers
 from opi_runner.experience import TransitionStore
 
@@ -333,7 +334,9 @@ class _Recorder(TrainingSeriesRecorder):
                 self.episode_step.append(self.num_timesteps - self.n_envs + i + 1)
                 self.episode_reward.append(float(episode.get("r", np.nan)))
                 self.episode_length.append(int(episode.get("l", -1)))
-                self.episode_success.append(bool(self.ring["terminated"][slot]))
+                self.episode_success.append(
+                    episode_success(info, bool(self.ring["terminated"][slot]), float(rewards[i]))
+                )
             self.is_start[i] = bool(dones[i])
             self.count += 1
         self.current = {k: np.array(v, copy=True) for k, v in new_obs.items()}

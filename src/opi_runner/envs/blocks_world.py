@@ -39,12 +39,12 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from opi_runner.envs.exact_model import ExactModel
-from opi_runner.envs.tables import LazyTransitionTable, SharedTableViews, read_only
+from opi_runner.checks import check_int, check_probability
+from opi_runner.envs.exact_model import ExactModel, with_failures
+from opi_runner.envs.tables import LazyTransitionTable, TableWorldEnv, read_only
 
 STEP_REWARD = -1.0
 GOAL_REWARD = 100.0
@@ -61,15 +61,6 @@ _OTHER = np.array([140, 140, 140], dtype=np.uint8)
 _BORDER = np.array([0, 0, 0], dtype=np.uint8)
 
 
-def _check_int(name: str, value: Any, low: int, high: int | None = None) -> int:
-    """``value`` as an int in ``[low, high]`` (``high=None``: unbounded), else ValueError."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    if ok and value >= low and (high is None or value <= high):
-        return int(value)
-    allowed = f"[{low}, {high}]" if high is not None else f">= {low}"
-    raise ValueError(f"{name} must be an integer in {allowed}, got {value!r}")
-
-
 def _validate(
     goal_position: Any,
     goal_height: Any,
@@ -80,18 +71,13 @@ def _validate(
     max_steps: Any = 1,
 ) -> None:
     # A second position is needed for a start that is not the goal.
-    num_positions = _check_int("num_positions", num_positions, 2)
-    num_blocks = _check_int("num_blocks", num_blocks, 1)
-    _check_int("goal_position", goal_position, 0, num_positions - 1)
-    _check_int("goal_height", goal_height, 0, num_blocks - 1)
-    _check_int("num_distractor_colors", num_distractor_colors, 0)
-    _check_int("max_steps", max_steps, 1)
-    try:
-        p = float(failure_probability)
-    except (TypeError, ValueError):
-        p = float("nan")
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"failure_probability must be a number in [0, 1], got {failure_probability!r}")
+    num_positions = check_int("num_positions", num_positions, 2)
+    num_blocks = check_int("num_blocks", num_blocks, 1)
+    check_int("goal_position", goal_position, 0, num_positions - 1)
+    check_int("goal_height", goal_height, 0, num_blocks - 1)
+    check_int("num_distractor_colors", num_distractor_colors, 0)
+    check_int("max_steps", max_steps, 1)
+    check_probability("failure_probability", failure_probability)
 
 
 def blocks_world_features(
@@ -237,7 +223,7 @@ def _world(num_blocks: int, num_positions: int) -> _World:
     return _World(num_blocks, num_positions)
 
 
-class BlocksWorldEnv(SharedTableViews, gym.Env):
+class BlocksWorldEnv(TableWorldEnv):
     """Move the focus block (block 0) to a goal position and height (Section 5.2 of the paper).
 
     :param goal_position: goal position of the focus block, in ``[0, num_positions)``.
@@ -275,8 +261,6 @@ class BlocksWorldEnv(SharedTableViews, gym.Env):
     ``check_env`` requires calls not to share observation objects).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
-
     def __init__(
         self,
         goal_position: int = 0,
@@ -291,27 +275,19 @@ class BlocksWorldEnv(SharedTableViews, gym.Env):
         _validate(
             goal_position, goal_height, num_blocks, num_positions, num_distractor_colors, failure_probability, max_steps
         )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.goal_position = int(goal_position)
         self.goal_height = int(goal_height)
         self.num_blocks = int(num_blocks)
         self.num_positions = int(num_positions)
         self.num_distractor_colors = int(num_distractor_colors)
-        self.failure_probability = float(failure_probability)
-        self.max_steps = int(max_steps)
-        self.render_mode = render_mode
         self.num_features = feature_size(self.num_blocks, self.num_positions, self.num_distractor_colors)
         self.observation_space = spaces.Box(0.0, 1.0, (self.num_features,), np.float32)
-        self.action_space = spaces.Discrete(self.num_positions**2)
-        self._num_actions = self.num_positions**2
         self._world = _world(self.num_blocks, self.num_positions)
+        self._init_world(self._world, self.num_positions**2, failure_probability, max_steps, render_mode)
         self._goal_focus = self.goal_position * self.num_blocks + self.goal_height
-        self._fails = self.failure_probability > 0
         self._state = self._world.add(self._empty_start())
         self._colors: tuple[int, ...] | None = None
         self._bind_tables()
-        self._elapsed = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -343,16 +319,7 @@ class BlocksWorldEnv(SharedTableViews, gym.Env):
         return obs.copy(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if action.__class__ is not int or not 0 <= action < self._num_actions:
-            action = self._action_index(action)
-        state = self._state
-        # Draw only when failures are on, so that p = 0 leaves the random stream untouched.
-        if not (self._fails and self.np_random.random() < self.failure_probability):
-            row = self._next[state]
-            if row is None:
-                row = self._world.expand(state)
-            state = self._state = row[action]
-        self._elapsed += 1
+        state = self._advance(action)
         terminated = self._focus[state] == self._goal_focus
         obs = self._observations.get(state)
         if obs is None:
@@ -360,23 +327,11 @@ class BlocksWorldEnv(SharedTableViews, gym.Env):
         reward = GOAL_REWARD if terminated else STEP_REWARD
         return obs.copy(), reward, terminated, self._elapsed >= self.max_steps, {"is_success": terminated}
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return self._render()
-
     # ------------------------------------------------------------------ helpers
     @property
     def stacks(self) -> Stacks:
         """The current configuration: one bottom-to-top tuple of block ids per position."""
         return self._world.configs[self._state]
-
-    def successful_action_mask(self) -> np.ndarray:
-        """``(num_positions**2,)`` bool: the moves that change the configuration (ignoring failures).
-
-        The array is a shared read-only table row: copy it before modifying it.
-        """
-        return self._world.mask(self._state)
 
     def exact_model(self) -> ExactModel:
         """The exact model of this env's task (see :func:`blocks_world_exact_model`)."""
@@ -408,14 +363,6 @@ class BlocksWorldEnv(SharedTableViews, gym.Env):
     def _empty_start(self) -> Stacks:
         # A placeholder state until the first reset: every block on position 0.
         return (tuple(range(self.num_blocks)),) + tuple(() for _ in range(self.num_positions - 1))
-
-    def _action_index(self, action: Any) -> int:
-        """``action`` as an int, or ValueError (the slow path of :meth:`step`)."""
-        if isinstance(action, np.integer) and 0 <= action < self._num_actions:
-            return int(action)
-        if self.action_space.contains(action):
-            return int(action)
-        raise ValueError(f"action must be an integer in [0, {self.action_space.n}), got {action!r}")
 
     def _random_start(self) -> int:
         if self._starts is not None:
@@ -561,14 +508,13 @@ def blocks_world_exact_model(
     so the model is the task's model once per colour assignment (``num_distractor_colors **
     num_blocks`` copies: 3840 states for 4 colours) and starts from all of them.
 
-    Raises ValueError for ``failure_probability > 0``: that MDP is not deterministic, and an
-    :class:`ExactModel` holds one next state per action.
+    With ``failure_probability > 0`` the model is stochastic, as the env is: every move fails
+    with that probability and leaves the configuration unchanged, reward -1 (a move into the
+    goal then pays +100 with probability ``1 - failure_probability``); a no-op keeps one outcome.
+    The states are the same (failures add no configuration); with failure probability 1 the
+    goal is never reached, so only the start states are kept.
     """
     _validate(goal_position, goal_height, num_blocks, num_positions, num_distractor_colors, failure_probability)
-    if failure_probability > 0:
-        raise ValueError(
-            f"failure_probability must be 0 for an exact model (deterministic transitions only), got {failure_probability!r}"
-        )
     goal = (int(goal_position), int(goal_height))
     num_actions = num_positions**2
     color_sets: list[tuple[int, ...] | None] = (
@@ -627,10 +573,12 @@ def blocks_world_exact_model(
     is_goal = np.array([_focus_at(stacks) == goal for stacks, _ in representative])
     live = ~terminal
     reward[live] = np.where(is_goal[next_state[live]], GOAL_REWARD, STEP_REWARD)
-    return ExactModel(
+    model = ExactModel(
         observations=np.stack(observations),
         next_state=next_state,
         reward=reward,
         terminal=terminal,
         start_states=np.array(start_states, dtype=np.int64),
     )
+    model = with_failures(model, float(failure_probability), STEP_REWARD)
+    return model.restricted(model.reachable()) if failure_probability == 1 else model

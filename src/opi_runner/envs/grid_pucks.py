@@ -24,12 +24,12 @@ from itertools import combinations
 from math import comb
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from opi_runner.envs.exact_model import ExactModel
-from opi_runner.envs.tables import LazyTransitionTable, SharedTableViews, read_only
+from opi_runner.checks import check_int, check_probability
+from opi_runner.envs.exact_model import ExactModel, with_failures
+from opi_runner.envs.tables import LazyTransitionTable, TableWorldEnv, read_only
 
 GOAL_REWARD = 10.0
 CELL_PIXELS = 28  # the reference renders 4 cells as 112x112 pixels
@@ -41,14 +41,11 @@ _HAND_FULL = np.array([230, 120, 20], dtype=np.uint8)
 _MARKER = np.array([255, 255, 255], dtype=np.uint8)
 
 
-def _validate(num_cells: int, num_pucks: int, max_steps: int | None = None) -> None:
-    if not isinstance(num_cells, (int, np.integer)) or num_cells < 2:
-        raise ValueError(f"num_cells must be an integer >= 2, got {num_cells!r}")
-    if not isinstance(num_pucks, (int, np.integer)) or not 2 <= num_pucks <= num_cells**2:
-        # One puck would be a goal at the start; more pucks than cells cannot start apart.
-        raise ValueError(f"num_pucks must be an integer in [2, num_cells**2 = {num_cells**2}], got {num_pucks!r}")
-    if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+def _validate(num_cells: int, num_pucks: int, failure_probability: float = 0.0) -> None:
+    num_cells = check_int("num_cells", num_cells, 2)
+    # One puck would be a goal at the start; more pucks than cells cannot start apart.
+    check_int("num_pucks", num_pucks, 2, num_cells**2)
+    check_probability("failure_probability", failure_probability)
 
 
 def _is_goal(counts: np.ndarray, num_pucks: int) -> bool:
@@ -122,11 +119,13 @@ def _grid(num_cells: int, num_pucks: int) -> _Grid:
     return _Grid(num_cells, num_pucks)
 
 
-class GridPucksEnv(SharedTableViews, gym.Env):
+class GridPucksEnv(TableWorldEnv):
     """Stack all pucks on one cell of a grid (Figure 1 of the paper).
 
     :param num_cells: grid side; the grid has ``num_cells**2`` cells and as many actions.
     :param num_pucks: number of pucks (at least 2); the goal is a stack of all of them.
+    :param failure_probability: probability that an action fails and is a no-op (as in blocks
+        world; 0, the paper's setting, by default).
     :param max_steps: the episode is truncated after this many steps.
     :param render_mode: ``None`` or ``"rgb_array"`` (a ``(28*num_cells, 28*num_cells, 3)``
         uint8 picture: one grey disc per non-empty cell, darker when higher, with one white
@@ -151,30 +150,24 @@ class GridPucksEnv(SharedTableViews, gym.Env):
     requires calls not to share observation objects).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
-
     def __init__(
         self,
         num_cells: int = 4,
         num_pucks: int = 2,
         max_steps: int = 20,
         render_mode: str | None = None,
+        failure_probability: float = 0.0,
     ) -> None:
-        _validate(num_cells, num_pucks, max_steps)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        _validate(num_cells, num_pucks, failure_probability)
         self.num_cells = int(num_cells)
         self.num_pucks = int(num_pucks)
-        self.max_steps = int(max_steps)
-        self.render_mode = render_mode
         self.num_grid = self.num_cells**2
         self.observation_space = spaces.Box(0, self.num_pucks, (self.num_grid + 1,), np.int64)
-        self.action_space = spaces.Discrete(self.num_grid)
         self._grid = _grid(self.num_cells, self.num_pucks)
+        self._init_world(self._grid, self.num_grid, failure_probability, max_steps, render_mode)
         self._bind_tables()
         # A placeholder until the first reset: pucks on the first cells.
         self._state = self._grid.add((1,) * self.num_pucks + (0,) * (self.num_grid - self.num_pucks + 1))
-        self._elapsed = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -194,13 +187,7 @@ class GridPucksEnv(SharedTableViews, gym.Env):
         return self._observations[self._state].copy(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if action.__class__ is not int or not 0 <= action < self.num_grid:
-            action = self._action_index(action)
-        row = self._next[self._state]
-        if row is None:
-            row = self._grid.expand(self._state)
-        state = self._state = row[action]
-        self._elapsed += 1
+        state = self._advance(action)
         terminated = self._goal[state]
         reward = GOAL_REWARD if terminated else 0.0
         return (
@@ -211,23 +198,14 @@ class GridPucksEnv(SharedTableViews, gym.Env):
             {"is_success": terminated},
         )
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
+    def _render(self) -> np.ndarray:
         state = self._grid.states[self._state]
         return render_grid(np.array(state[:-1], dtype=np.int64), state[-1], self.num_cells, self.num_pucks)
 
     # ------------------------------------------------------------------ helpers
-    def successful_action_mask(self) -> np.ndarray:
-        """``(num_cells**2,)`` bool: the actions that change the state (all places; picks of non-empty cells).
-
-        The array is a shared read-only table row: copy it before modifying it.
-        """
-        return self._grid.mask(self._state)
-
     def exact_model(self) -> ExactModel:
         """The exact model of this env's MDP (see :func:`grid_pucks_exact_model`)."""
-        return grid_pucks_exact_model(self.num_cells, self.num_pucks)
+        return grid_pucks_exact_model(self.num_cells, self.num_pucks, self.failure_probability)
 
     # The grid's growing tables, bound to the env so that a step does no attribute chasing.
     # Copies and pickles leave them out and bind those of the shared grid again.
@@ -238,14 +216,6 @@ class GridPucksEnv(SharedTableViews, gym.Env):
         self._goal = self._grid.goal
         self._observations = self._grid.observations
         self._starts = self._grid.starts
-
-    def _action_index(self, action: Any) -> int:
-        """``action`` as an int, or ValueError (the slow path of :meth:`step`)."""
-        if isinstance(action, np.integer) and 0 <= action < self.num_grid:
-            return int(action)
-        if self.action_space.contains(action):
-            return int(action)
-        raise ValueError(f"action must be an integer in [0, {self.num_grid}), got {action!r}")
 
     def _parse_state(self, state: Any) -> tuple[np.ndarray, int]:
         arr = np.asarray(state)
@@ -296,7 +266,7 @@ def render_grid(counts: np.ndarray, hand: int, num_cells: int, num_pucks: int) -
     return image
 
 
-def grid_pucks_exact_model(num_cells: int = 4, num_pucks: int = 2) -> ExactModel:
+def grid_pucks_exact_model(num_cells: int = 4, num_pucks: int = 2, failure_probability: float = 0.0) -> ExactModel:
     """Every reachable state of the grid pucks MDP with the next state and reward of every action.
 
     States are found by breadth-first search from every start state (pucks on distinct cells,
@@ -307,8 +277,11 @@ def grid_pucks_exact_model(num_cells: int = 4, num_pucks: int = 2) -> ExactModel
 
     With ``k`` pucks on ``n = num_cells**2`` cells every placement of the pucks is reachable:
     ``C(n+k-1, k)`` with the hand empty plus ``C(n+k-2, k-1)`` holding one (152 for 4x4, 2 pucks).
+
+    With ``failure_probability > 0`` the model is stochastic: every action fails with that
+    probability, leaving the state unchanged with reward 0 (a no-op keeps one outcome).
     """
-    _validate(num_cells, num_pucks)
+    _validate(num_cells, num_pucks, failure_probability)
     num_grid = num_cells**2
     starts: list[np.ndarray] = []
     # Lexicographic combinations give a reproducible state order.
@@ -353,10 +326,12 @@ def grid_pucks_exact_model(num_cells: int = 4, num_pucks: int = 2) -> ExactModel
             next_state[s], reward[s] = rows[s]
         else:
             terminal[s] = True
-    return ExactModel(
+    model = ExactModel(
         observations=np.stack(observations),
         next_state=next_state,
         reward=reward,
         terminal=terminal,
         start_states=np.array(start_states, dtype=np.int64),
     )
+    model = with_failures(model, float(failure_probability), 0.0)
+    return model.restricted(model.reachable()) if failure_probability == 1 else model

@@ -1,4 +1,5 @@
-"""Lazily grown transition tables shared by the small discrete worlds (blocks world, grid pucks).
+"""Lazily grown transition tables shared by the small discrete worlds (blocks world, grid pucks),
+and :class:`TableWorldEnv`, the env scaffolding both worlds share.
 
 Stepping such a world is then a table lookup: a state gets an index (and whatever a subclass
 derives from it) when first met, and its row of next states and its successful-action mask when
@@ -10,9 +11,12 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Hashable
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
+import gymnasium as gym
 import numpy as np
+
+from opi_runner.checks import check_int, check_probability
 
 State = TypeVar("State", bound=Hashable)
 
@@ -99,3 +103,70 @@ class SharedTableViews:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._bind_tables()
+
+
+class TableWorldEnv(SharedTableViews, gym.Env):
+    """What blocks world and grid pucks share: render-mode and argument checks, action parsing,
+    stepping through a shared :class:`LazyTransitionTable` with optional action failures (a
+    failed action is a no-op, after Wolfe & Barto), ``render`` and the successful-action mask.
+
+    A subclass calls :meth:`_init_world`, binds ``_next`` (the table's ``next`` list) in its
+    ``_bind_tables`` and implements ``_render``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def _init_world(
+        self,
+        table: LazyTransitionTable,
+        num_actions: int,
+        failure_probability: float,
+        max_steps: int,
+        render_mode: str | None,
+    ) -> None:
+        self.failure_probability = check_probability("failure_probability", failure_probability)
+        self.max_steps = check_int("max_steps", max_steps, 1)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.action_space = gym.spaces.Discrete(num_actions)
+        self._num_actions = int(num_actions)
+        self._table = table
+        self._fails = self.failure_probability > 0
+        self._elapsed = 0
+
+    def _advance(self, action: Any) -> int:
+        """Apply ``action`` to the current state (unless it fails) and count the step; returns the new state."""
+        if action.__class__ is not int or not 0 <= action < self._num_actions:
+            action = self._action_index(action)
+        # Draw only when failures are on, so that p = 0 leaves the random stream untouched.
+        if not (self._fails and self.np_random.random() < self.failure_probability):
+            row = self._next[self._state]
+            if row is None:
+                row = self._table.expand(self._state)
+            self._state = row[action]
+        self._elapsed += 1
+        return self._state
+
+    def _action_index(self, action: Any) -> int:
+        """``action`` as an int, or ValueError (the slow path of ``step``)."""
+        if isinstance(action, np.integer) and 0 <= action < self._num_actions:
+            return int(action)
+        if self.action_space.contains(action):
+            return int(action)
+        raise ValueError(f"action must be an integer in [0, {self._num_actions}), got {action!r}")
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._render()
+
+    def _render(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def successful_action_mask(self) -> np.ndarray:
+        """``(num_actions,)`` bool: the actions that change the current state (ignoring failures).
+
+        The array is a shared read-only table row: copy it before modifying it.
+        """
+        return self._table.mask(self._state)

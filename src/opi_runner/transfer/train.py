@@ -37,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file
 
+from opi_runner.checks import episode_success
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
 from opi_runner.quotient import QuotientMDP
@@ -295,7 +296,7 @@ class _EpisodeRecorder(TrainingSeriesRecorder):
             self.end_steps.append(self.num_timesteps - self.n_envs + int(i) + 1)
             self.returns.append(float(episode.get("r", np.nan)))
             self.lengths.append(int(episode.get("l", -1)))
-            self.successes.append(bool(info["is_success"]) if "is_success" in info else terminated and rewards[i] > 0)
+            self.successes.append(episode_success(info, terminated, float(rewards[i])))
         if self.stop_window is not None and np.any(dones):
             window, rate = self.stop_window
             if len(self.successes) >= window and sum(self.successes[-window:]) >= required_successes(window, rate):
