@@ -18,11 +18,19 @@ Columns of the per-budget summary (``<out>.md``):
 * ``optimal``: tasks whose quotient plans the optimal return from every start state;
   ``return``: achieved / optimal return summed over start states.
 
+With ``--failure-probability p > 0`` every move fails with probability p (Wolfe & Barto's
+0.2), the exact model and minimal partition are the stochastic ones, and planning is scored
+by the exact expected return of the learned policy within the env's 20-step limit against
+the exact optimum over the same limit (no sampling noise). ``--split test`` runs OPI with the
+split test for stochastic dynamics (``OPIConfig.split``, level ``--alpha``).
+
 ``<out>.csv`` has one row per task, budget and seed; ``<out>.png`` plots the summary.
 
 Usage::
 
     .venv/bin/python scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2
+    .venv/bin/python scripts/blocks_world_budget.py --failure-probability 0.2 --split test \\
+        --steps 20000 50000 100000 --seeds 0 1 2 3 4 --out results/blocks_world_budget_failure
 """
 
 from __future__ import annotations
@@ -31,8 +39,11 @@ import argparse
 import csv
 import functools
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -56,11 +67,35 @@ CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockC
 TASKS = [(position, height) for position in range(4) for height in range(3)]
 
 
+@dataclass(frozen=True)
+class Case:
+    """One finite MDP of a budget study: how to make its env, its exact model, minimal
+    partition and optimal values, and the horizon over which returns are compared."""
+
+    make_env: Callable[[], gym.Env]
+    model: ExactModel
+    minimal: ExactPartition
+    optimal_values: np.ndarray
+    horizon: int
+    columns: dict[str, object]  # what identifies the case in the CSV
+
+
 @functools.cache
-def exact_task(goal_position: int, goal_height: int) -> tuple[ExactModel, ExactPartition, np.ndarray]:
-    """The exact model of a task, its minimal partition and its optimal values (once per task)."""
-    model = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height).exact_model()
-    return model, minimal_partition(model), model.optimal_values()
+def blocks_world_case(goal_position: int, goal_height: int, failure_probability: float = 0.0) -> Case:
+    """A blocks-world task (exact model, minimal partition and optima once per task)."""
+
+    def make_env() -> BlocksWorldEnv:
+        return BlocksWorldEnv(
+            goal_position=goal_position, goal_height=goal_height, failure_probability=failure_probability
+        )
+
+    env = make_env()
+    model = env.exact_model()
+    # Deterministic: the infinite-horizon optimum (every optimal path is shorter than the
+    # time limit); stochastic: the optimum over the env's time limit, exactly.
+    optimal = model.optimal_values() if model.is_deterministic else model.optimal_values(tol=0, max_iter=env.max_steps)
+    columns = {"goal_position": goal_position, "goal_height": goal_height}
+    return Case(make_env, model, minimal_partition(model), optimal, env.max_steps, columns)
 
 
 def by_budget(rows: list[dict[str, float]]) -> dict[int, list[dict[str, float]]]:
@@ -68,36 +103,50 @@ def by_budget(rows: list[dict[str, float]]) -> dict[int, list[dict[str, float]]]
     return {steps: [row for row in rows if row["steps"] == steps] for steps in sorted({row["steps"] for row in rows})}
 
 
-def run_one(
-    goal_position: int, goal_height: int, steps: int, seed: int, classifier: str, ta: int = 0
-) -> dict[str, float]:
-    """Collect, partition, score and plan for one task, budget and seed."""
-    env = BlocksWorldEnv(goal_position=goal_position, goal_height=goal_height)
+def policy_action_probabilities(policy: QuotientPolicy, model: ExactModel) -> np.ndarray:
+    """``(S, A)`` probability that ``policy`` takes each action in each live state of ``model``."""
+    pi = np.zeros((model.num_states, model.num_actions))
+    for s in np.flatnonzero(~model.terminal):
+        actions, weights = policy.action_distribution(model.observations[s])
+        pi[s, actions] = 1.0 / len(actions) if weights is None else weights
+    return pi
+
+
+def run_case(case: Case, steps: int, seed: int, make_classifier: Callable[[], object], config: OPIConfig):
+    """Collect, partition, score and plan for one case, budget and seed.
+
+    Planning is scored from every start state of the exact model: for a deterministic model
+    by one episode from each in the env (the return is then exact); for a stochastic one by
+    the exact expected return of the policy over the env's time limit (policy evaluation in
+    the exact model, no sampling noise), against the exact optimum over the same horizon.
+    """
+    env = case.make_env()
     store = collect_random(env, steps, seed=seed)
-    model, minimal, optimal_values = exact_task(goal_position, goal_height)
+    model, minimal = case.model, case.minimal
     states, actions = store_pair_indices(store, model)
     live_pairs = int((~model.terminal).sum()) * model.num_actions
     visited = len(np.unique(states * model.num_actions + actions))
 
-    config = OPIConfig(ta=ta, max_blocks=100, projection_batch_size=4096)
-    make = CLASSIFIERS[classifier]
-    result = online_partition_iteration(store, lambda: make(model.num_actions), config, seed=seed)
+    result = online_partition_iteration(store, make_classifier, config, seed=seed)
     scores = score_partition(result.block_labels, store_pair_labels(store, model, minimal))
 
     starts = model.start_states
-    optimal = optimal_values[starts]
+    optimal = case.optimal_values[starts]
     policy = QuotientPolicy(QuotientMDP.from_partition(result), result.classifier, rng=seed)
-    achieved = evaluate(
-        env,
-        policy,
-        episodes=len(starts),
-        seed=seed,
-        start_states=list(model.observations[starts]),
-        start_key="observation",
-    ).episode_rewards
+    if model.is_deterministic:
+        achieved = evaluate(
+            env,
+            policy,
+            episodes=len(starts),
+            seed=seed,
+            start_states=list(model.observations[starts]),
+            start_key="observation",
+        ).episode_rewards
+    else:
+        pi = policy_action_probabilities(policy, model)
+        achieved = model.policy_values(pi, horizon=case.horizon)[starts]
     return {
-        "goal_position": goal_position,
-        "goal_height": goal_height,
+        **case.columns,
         "steps": steps,
         "seed": seed,
         "unseen_pairs": live_pairs - visited,
@@ -111,6 +160,24 @@ def run_one(
         "optimal_from_every_start": bool(np.allclose(achieved, optimal)),
         "return_ratio": float(achieved.sum() / optimal.sum()),
     }
+
+
+def run_one(
+    goal_position: int,
+    goal_height: int,
+    steps: int,
+    seed: int,
+    classifier: str,
+    ta: int = 0,
+    failure_probability: float = 0.0,
+    split: str = "exact",
+    alpha: float = 1e-3,
+) -> dict[str, float]:
+    """Collect, partition, score and plan for one blocks-world task, budget and seed."""
+    config = OPIConfig(ta=ta, max_blocks=100, projection_batch_size=4096, split=split, alpha=alpha)
+    make = CLASSIFIERS[classifier]
+    case = blocks_world_case(goal_position, goal_height, failure_probability)
+    return run_case(case, steps, seed, lambda: make(case.model.num_actions), config)
 
 
 def summarise(rows: list[dict[str, float]]) -> str:
@@ -168,32 +235,57 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--classifier", choices=sorted(CLASSIFIERS), default="tree")
     parser.add_argument("--ta", type=int, default=0, help="block size threshold T_a (the paper: 0 for blocks world)")
+    parser.add_argument(
+        "--failure-probability",
+        type=float,
+        default=0.0,
+        help="probability that a move fails and is a no-op (Wolfe & Barto: 0.2; the paper: 0)",
+    )
+    parser.add_argument(
+        "--split", choices=["exact", "test"], default="exact", help="OPI split rule (test: for stochastic dynamics)"
+    )
+    parser.add_argument("--alpha", type=float, default=1e-3, help="level of the split test (--split test)")
     parser.add_argument("--out", type=Path, default=Path("results/blocks_world_budget"))
     args = parser.parse_args(argv)
     if min(args.steps) < 1:
         parser.error(f"--steps must be >= 1, got {min(args.steps)}")
     if args.ta < 0:
         parser.error(f"--ta must be >= 0, got {args.ta}")
+    if not 0.0 <= args.failure_probability < 1.0:
+        parser.error(f"--failure-probability must be in [0, 1), got {args.failure_probability}")
+    if not 0.0 < args.alpha < 1.0:
+        parser.error(f"--alpha must be in (0, 1), got {args.alpha}")
 
     jobs = [(p, h, s, seed) for s in args.steps for seed in args.seeds for p, h in TASKS]
     rows = [
-        run_one(p, h, s, seed, args.classifier, args.ta)
+        run_one(p, h, s, seed, args.classifier, args.ta, args.failure_probability, args.split, args.alpha)
         for p, h, s, seed in tqdm(jobs, desc="tasks", disable=not sys.stderr.isatty())
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with args.out.with_suffix(".csv").open("w", newline="") as handle:
+    setting = ""
+    if args.failure_probability > 0 or args.split != "exact":
+        setting = f", failure probability {args.failure_probability:g}, split {args.split}"
+        setting += f" (alpha {args.alpha:g})" if args.split == "test" else ""
+    write_outputs(
+        rows,
+        args.out,
+        f"Blocks world, 12 tasks x seeds {args.seeds}, classifier {args.classifier}, "
+        f"T_a {args.ta}, cap 100{setting} (`scripts/blocks_world_budget.py`)",
+    )
+    return 0
+
+
+def write_outputs(rows: list[dict[str, float]], out: Path, title: str) -> None:
+    """``<out>.csv`` (one row per run), ``<out>.md`` (the summary under ``title``) and ``<out>.png``."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.with_suffix(".csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     table = summarise(rows)
-    args.out.with_suffix(".md").write_text(
-        f"Blocks world, 12 tasks x seeds {args.seeds}, classifier {args.classifier}, T_a {args.ta}, cap 100 "
-        f"(`scripts/blocks_world_budget.py`):\n\n{table}"
-    )
-    plot(rows, args.out.with_suffix(".png"))
+    out.with_suffix(".md").write_text(f"{title}:\n\n{table}")
+    plot(rows, out.with_suffix(".png"))
     print(table, end="")
-    print(f"wrote {args.out.with_suffix('.md')}, .csv and .png")
-    return 0
+    print(f"wrote {out.with_suffix('.md')}, .csv and .png")
 
 
 if __name__ == "__main__":

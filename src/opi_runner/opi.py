@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc
 from tqdm.auto import tqdm
 
 from opi_runner.arrays import unique_rows
@@ -242,19 +242,38 @@ def g_test(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         expected = rows * cols / total
         g = 2.0 * np.where(counts > 0, counts * np.log(counts / expected), 0.0).sum(axis=(-2, -1))
     df = ((rows[..., 0] > 0).sum(axis=-1) - 1) * ((cols[..., 0, :] > 0).sum(axis=-1) - 1)
-    p = np.where(df > 0, chi2.sf(g, np.maximum(df, 1)), 1.0)
+    p = np.where(df > 0, chdtrc(np.maximum(df, 1), g), 1.0)  # chi2.sf without its overhead
     return g, p
 
 
-def _cluster_members(table: np.ndarray, level: float) -> np.ndarray:
+def _merge_alike(pooled: np.ndarray, cluster: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the two clusters most alike while their G-test does not reject at ``level``."""
+    while len(pooled) > 1:
+        a, b = np.triu_indices(len(pooled), 1)
+        _, p = g_test(np.stack([pooled[a], pooled[b]], axis=1))
+        best = int(np.argmax(p))
+        if p[best] < level:
+            break
+        keep, drop = int(a[best]), int(b[best])
+        pooled[keep] += pooled[drop]
+        pooled = np.delete(pooled, drop, axis=0)
+        cluster = np.where(cluster == drop, keep, cluster)
+        cluster[cluster > drop] -= 1
+    return pooled, cluster
+
+
+def _cluster_members(table: np.ndarray, level: float, max_rounds: int = 20) -> np.ndarray:
     """Group the members (rows of a members x outcomes count ``table``) into clusters of
     homogeneous outcome distributions; returns the cluster of every member.
 
-    Members are taken in decreasing order of their sample counts (the best estimated first);
-    each joins the cluster whose pooled counts its own counts fit best (the largest G-test
-    p-value) when that p-value is at least ``level``, else it opens a new cluster. Then the
-    two clusters most alike are merged while their G-test does not reject at ``level`` (so a
-    member that opened a cluster by chance rejoins its peers).
+    1. Seeding: members in decreasing order of their sample counts (the best estimated
+       first) each join the cluster whose pooled counts they fit best (the largest G-test
+       p-value) when that p-value is at least ``level``, else open a new cluster.
+    2. Then, until nothing changes: every member moves to the cluster under whose pooled
+       outcome distribution its counts are most likely (k-means for count vectors; a seed
+       cluster founded by an unusual member is thereby emptied of the members that only
+       tolerated it), empty clusters go, and the two clusters most alike are merged while
+       their G-test does not reject at ``level`` (so clusters always differ significantly).
     """
     m, k = table.shape
     order = np.argsort(-table.sum(axis=1), kind="stable")
@@ -271,17 +290,19 @@ def _cluster_members(table: np.ndarray, level: float) -> np.ndarray:
                 continue
         cluster[i] = len(pooled)
         pooled = np.vstack([pooled, row])
-    while len(pooled) > 1:
-        a, b = np.triu_indices(len(pooled), 1)
-        _, p = g_test(np.stack([pooled[a], pooled[b]], axis=1))
-        best = int(np.argmax(p))
-        if p[best] < level:
+    pooled, cluster = _merge_alike(pooled, cluster, level)
+    for _ in range(max_rounds):
+        # Add-half smoothing: an outcome a cluster never showed is unlikely, not impossible.
+        log_q = np.log((pooled + 0.5) / (pooled + 0.5).sum(axis=1, keepdims=True))
+        moved = (table @ log_q.T).argmax(axis=1)
+        _, moved = np.unique(moved, return_inverse=True)  # drop emptied clusters
+        moved = moved.reshape(-1)
+        pooled = np.zeros((int(moved.max()) + 1, k))
+        np.add.at(pooled, moved, table)
+        pooled, moved = _merge_alike(pooled, moved, level)
+        if np.array_equal(moved, cluster):
             break
-        keep, drop = int(a[best]), int(b[best])
-        pooled[keep] += pooled[drop]
-        pooled = np.delete(pooled, drop, axis=0)
-        cluster[cluster == drop] = keep
-        cluster[cluster > drop] -= 1
+        cluster = moved
     return cluster
 
 
@@ -378,6 +399,12 @@ def online_partition_iteration(
         # One block to start: rewards are outcomes compared by the test (module docstring).
         labels = np.zeros(n, dtype=np.int64)
         members = pair_members(store)
+        # A member's transitions share its label, so the classifier is fitted on one row per
+        # member: the same (state, action) -> block table, at the cost of the distinct pairs.
+        fit_rows = np.unique(members, return_index=True)[1]
+        fit_observations, fit_actions = obs_take(store.observations, fit_rows), store.actions[fit_rows]
+    else:
+        fit_rows, fit_observations, fit_actions = slice(None), store.observations, store.actions
     num_blocks = int(labels.max()) + 1
     live = np.flatnonzero(~goal)
 
@@ -390,7 +417,7 @@ def online_partition_iteration(
         started = time.perf_counter()
         classifier = make_classifier()
         metrics = classifier.fit(
-            store.observations, store.actions, labels, num_blocks, seed=_iteration_seed(seed, iteration)
+            fit_observations, fit_actions, labels[fit_rows], num_blocks, seed=_iteration_seed(seed, iteration)
         )
         membership, live_conf = project_states(
             classifier, store.next_observations, num_blocks, config.tc, config.projection_batch_size, live

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.stats import chi2_contingency
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier, StateActionClassifier
 from opi_runner.envs.blocks_world import BlocksWorldEnv
@@ -11,6 +12,7 @@ from opi_runner.experience import TransitionStore, collect_random
 from opi_runner.opi import (
     OPIConfig,
     _split_round,
+    g_test,
     online_partition_iteration,
     project_states,
     unique_rows,
@@ -324,3 +326,106 @@ def test_dict_observations():
         dict_store, lambda: DecisionTreeBlockClassifier(2), OPIConfig(projection_batch_size=3), seed=0
     )
     assert groups(pair_blocks(store, result.block_labels)) == CHAIN_PARTITION
+
+
+# ----------------------------------------------------------------------------- split test
+A0, A1, B, G = 0, 1, 2, 3
+MOVE, SWAP = 0, 1
+
+
+def noisy_store(copies: int = 300, seed: int = 0) -> TransitionStore:
+    """Two mirror states A0, A1, a state B and the goal G (terminal), sampled ``copies`` times per pair.
+
+    * MOVE in A_i: to B w.p. 0.8, else stay (reward 0). SWAP in A_i: to the other A (reward 0).
+    * MOVE in B: to G w.p. 0.5 (reward 1, terminates), else stay. SWAP in B: to A0 or A1, 1/2 each.
+    """
+    rng = np.random.default_rng(seed)
+    obs, actions, rewards, nxt, term = [], [], [], [], []
+    for s in (A0, A1, B):
+        for a in (MOVE, SWAP):
+            for _ in range(copies):
+                if s in (A0, A1):
+                    s2 = (B if rng.random() < 0.8 else s) if a == MOVE else 1 - s
+                else:
+                    s2 = (G if rng.random() < 0.5 else B) if a == MOVE else int(rng.integers(2))
+                obs.append(s), actions.append(a), nxt.append(s2), rewards.append(float(s2 == G)), term.append(s2 == G)
+    obs_arr = np.array(obs)
+    return TransitionStore.from_lists(
+        obs, actions, rewards, nxt, term, [False] * len(obs), is_start=(obs_arr == A0) & (np.arange(len(obs)) % 7 == 0)
+    )
+
+
+def noisy_tree() -> DecisionTreeBlockClassifier:
+    return DecisionTreeBlockClassifier(2, num_states=4)
+
+
+def test_split_test_recovers_the_stochastic_minimal_partition():
+    """By hand: A0 and A1 are alike (mirror images), so (A0, MOVE) ~ (A1, MOVE) (B w.p. 0.8,
+    back into {A0, A1} w.p. 0.2); every SWAP leads into {A0, A1} w.p. 1 with reward 0, so
+    (A0, SWAP) ~ (A1, SWAP) ~ (B, SWAP); (B, MOVE) is alone (goal w.p. 1/2). Three blocks,
+    and three abstract states ({A0, A1}, {B}, goal)."""
+    store = noisy_store()
+    result = online_partition_iteration(store, noisy_tree, OPIConfig(split="test"), seed=0)
+    assert groups(pair_blocks(store, result.block_labels)) == {
+        frozenset({(A0, MOVE), (A1, MOVE)}),
+        frozenset({(A0, SWAP), (A1, SWAP), (B, SWAP)}),
+        frozenset({(B, MOVE)}),
+    }
+    assert result.converged and result.num_state_blocks == 3 and result.split == "test"
+    # Block rewards are the blocks' mean rewards: (B, MOVE) pays 1 about half the time.
+    move_b = result.block_labels[(store.observations == B) & (store.actions == MOVE)][0]
+    assert 0.4 < result.block_rewards[move_b] < 0.6
+    assert np.all(np.delete(result.block_rewards, move_b) == 0.0)
+
+
+def test_the_paper_rule_tears_noisy_pairs_apart():
+    """The exact split on the same data: (A0, MOVE)'s transitions into B and back into A0 end
+    in different blocks (the split the test avoids)."""
+    store = noisy_store()
+    result = online_partition_iteration(store, noisy_tree, OPIConfig(split="exact"), seed=0)
+    pair = (store.observations == A0) & (store.actions == MOVE)
+    assert len(np.unique(result.block_labels[pair])) > 1
+
+
+def test_split_test_keeps_a_homogeneous_noisy_block_whole():
+    """Homogeneous noisy blocks (the SWAP block's 3 members, the MOVE block's 2) are not split
+    by chance: the partition has the 3 blocks on every seed tried."""
+    for seed in range(5):
+        store = noisy_store(copies=200, seed=seed)
+        result = online_partition_iteration(store, noisy_tree, OPIConfig(split="test", alpha=1e-3), seed=seed)
+        assert result.num_blocks == 3, seed
+
+
+def test_split_test_respects_ta():
+    """T_a still guards block sizes: no part of a split may hold ``ta`` transitions or fewer.
+    (B, MOVE) has 300 transitions, so T_a = 300 forbids splitting it off."""
+    store = noisy_store()
+    result = online_partition_iteration(store, noisy_tree, OPIConfig(split="test", ta=300), seed=0)
+    assert np.all(np.bincount(result.block_labels) > 300)
+    assert result.num_blocks < 3
+
+
+def test_g_test_matches_scipy_chi2_contingency():
+    rng = np.random.default_rng(0)
+    tables = rng.integers(0, 30, size=(20, 3, 4)).astype(float)
+    tables[0, :, 1] = 0  # an empty column: scipy needs it dropped, g_test ignores it
+    g, p = g_test(tables)
+    for table, g_one, p_one in zip(tables, g, p):
+        table = table[:, table.sum(axis=0) > 0]
+        stat, p_ref, _, _ = chi2_contingency(table, correction=False, lambda_="log-likelihood")
+        assert g_one == pytest.approx(stat) and p_one == pytest.approx(p_ref)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"split": "fuzzy"}, "split must be 'exact' or 'test'"),
+        ({"alpha": 0.0}, "alpha must be a number in"),
+        ({"alpha": 1.0}, "alpha must be a number in"),
+        ({"alpha": "0.05"}, "alpha must be a number in"),
+        ({"alpha": True}, "alpha must be a number in"),
+    ],
+)
+def test_split_settings_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        OPIConfig(**kwargs)

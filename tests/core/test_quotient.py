@@ -191,3 +191,42 @@ def test_evaluate_start_states():
     assert result.success_rate == 1.0
     with pytest.raises(ValueError, match="episodes must be >= 1"):
         evaluate(env, Scripted([0]), episodes=0)
+
+
+def test_from_partition_probabilistic_counts():
+    """With ``split="test"`` (or ``probabilistic=True``) P(k | b) is the fraction of b's
+    transitions into k: block 0 goes to key 1 three times and to key 2 once."""
+    result = OPIResult(
+        block_labels=np.array([0, 0, 0, 0, 1, 1]),
+        num_blocks=2,
+        block_rewards=np.array([0.0, 0.5]),
+        classifier=Fixed([0, 1], [1, 1]),
+        keys=np.array([[0, 0], [1, 1], [1, 0]], dtype=bool),
+        goal_key=0,
+        next_keys=np.array([1, 1, 2, 1, 0, 1]),
+        start_keys=np.array([1, -1, -1, -1, -1, -1]),
+        next_confidence=np.ones(6, np.float32),
+        split="test",
+    )
+    quotient = QuotientMDP.from_partition(result)
+    np.testing.assert_allclose(quotient.block_transitions, [[0.0, 0.75, 0.25], [0.5, 0.5, 0.0]])
+    np.testing.assert_array_equal(quotient.block_next, [1, 0])  # the most likely next state
+    assert QuotientMDP.from_partition(result, probabilistic=False).block_transitions is None
+
+
+def test_probabilistic_value_iteration_by_hand():
+    """far --b0--> near w.p. 1/2 (else stays far); near --b1 (+10)--> goal; b3: far -> far.
+    V(near) = 10 and V(far) = gamma (5 + V(far) / 2), so V(far) = 5 gamma / (1 - gamma / 2)."""
+    base = two_step()
+    transitions = np.zeros((4, 3))
+    transitions[0, [NEAR, FAR]] = 0.5
+    transitions[1, GOAL] = transitions[2, FAR] = transitions[3, FAR] = 1.0
+    quotient = QuotientMDP(base.keys, base.block_next, base.block_rewards, GOAL, base.start_states, transitions)
+    q = quotient.value_iteration(gamma=0.9, tol=1e-12)
+    far = 5 * 0.9 / (1 - 0.45)
+    np.testing.assert_allclose(q, [0.9 * (5 + far / 2), 10.0, 0.9 * far, 0.9 * far])
+    # Options plan for the probability of stepping into the target.
+    to_near = quotient.plan_to(NEAR, gamma=0.9, tol=1e-12)
+    assert to_near[0] == pytest.approx(0.5 / (1 - 0.45))  # 1/2 now, else the same again later
+    with pytest.raises(ValueError, match="rows summing to 1"):
+        QuotientMDP(base.keys, base.block_next, base.block_rewards, GOAL, None, transitions * 2)

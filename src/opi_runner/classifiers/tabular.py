@@ -7,6 +7,7 @@ A pair's features are the flattened observation (a one-hot for an integer state 
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -100,7 +101,11 @@ class TabularBlockClassifier(StateActionClassifier):
             raise ValueError(f"fit: labels must lie in [0, num_blocks={num_blocks})")
         x = self.pair_features(states, actions)
         self._model = self._make_model(seed)
-        self._model.fit(x, labels)
+        with warnings.catch_warnings():
+            # One row per pair (OPI's split test fits distinct pairs) has as many classes as
+            # rows in places; scikit-learn then guesses "regression?", which it is not.
+            warnings.filterwarnings("ignore", message="The number of unique classes is greater than 50%")
+            self._model.fit(x, labels)
         self._columns = np.asarray(self._model.classes_, dtype=np.int64)
         self._num_blocks = int(num_blocks)
         accuracy = float(np.mean(self._columns[self._raw_proba(x).argmax(axis=1)] == labels))

@@ -134,6 +134,34 @@ class ExactModel:
         q = self.optimal_q(gamma, tol, max_iter)
         return np.where(self.terminal, 0.0, q.max(axis=1, initial=-np.inf, where=~self.terminal[:, None]))
 
+    def policy_values(
+        self, action_probabilities: np.ndarray, horizon: int | None = None, gamma: float = 1.0, tol: float = 1e-9
+    ) -> np.ndarray:
+        """Expected return of a stationary policy from each state (0 for terminal states).
+
+        :param action_probabilities: ``(S, A)`` probability of each action in each state
+            (terminal rows are ignored).
+        :param horizon: return over at most this many steps (an env's time limit), exactly;
+            None: iterate to convergence (``tol``), for policies that end episodes surely.
+        """
+        pi = np.asarray(action_probabilities, dtype=np.float64)
+        if pi.shape != self.next_state.shape[:2]:
+            raise ValueError(f"action_probabilities must have shape {self.next_state.shape[:2]}, got {pi.shape}")
+        nxt = self.outcome_states
+        safe = np.where(nxt >= 0, nxt, 0)
+        p, r = self.outcome_probabilities, self.outcome_rewards
+        continues = ~self.terminal[safe] & (nxt >= 0)
+        live = ~self.terminal
+        values = np.zeros(self.num_states)
+        for _ in range(horizon if horizon is not None else 100_000):
+            q = (p * (r + gamma * np.where(continues, values[safe], 0.0))).sum(axis=-1)
+            new = np.where(live, (pi * q).sum(axis=1), 0.0)
+            done = horizon is None and np.max(np.abs(new - values)) < tol
+            values = new
+            if done:
+                break
+        return values
+
     def reachable(self) -> np.ndarray:
         """``(S,)`` bool: the states reachable from the start states by outcomes of positive probability."""
         seen = np.zeros(self.num_states, dtype=bool)
