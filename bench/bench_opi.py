@@ -5,7 +5,12 @@ scikit-learn's bare ``predict_proba`` on the same ``n * 16`` feature rows. The t
 classifier scores each distinct state once, so the dataset's repeated states (random
 experience revisits the 56-60 blocks-world states constantly) are cheaper than distinct ones.
 
-Run: ``.venv/bin/python bench/bench_opi.py [--steps 20000] [--repeats 3]``
+The last lines time a large partition: Taxi-v4 (404 reachable states x 6 actions, 753
+minimal state-action blocks) from ``--taxi-steps`` random transitions: State Projection of
+every next state with a tree trained on the exact 753-block labels, and OPI with the tree and a
+1 000-block cap recovering that partition from scratch.
+
+Run: ``.venv/bin/python bench/bench_opi.py [--steps 20000] [--repeats 3] [--taxi-steps 100000]``
 """
 
 from __future__ import annotations
@@ -14,12 +19,14 @@ import argparse
 import time
 from collections.abc import Callable
 
+import gymnasium as gym
 import numpy as np
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier
 from opi_runner.envs.blocks_world import BlocksWorldEnv
+from opi_runner.envs.exact_model import from_toy_text
 from opi_runner.experience import collect_random
-from opi_runner.homomorphism import minimal_partition, store_pair_labels
+from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
 from opi_runner.opi import OPIConfig, online_partition_iteration, project_states
 
 
@@ -37,6 +44,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000, help="random transitions (the OPI dataset size)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--taxi-steps", type=int, default=100_000, help="random Taxi transitions (0: skip Taxi)")
     args = parser.parse_args()
 
     env = BlocksWorldEnv(goal_position=1, goal_height=1)
@@ -85,6 +93,38 @@ def main() -> None:
     seconds = time.perf_counter() - start
     print(
         f"\nfull OPI on the {n} transitions: {result.num_blocks} blocks, {len(result.trace)} classifier fits, "
+        f"{seconds:.2f} s ({seconds / len(result.trace):.3f} s per iteration)"
+    )
+    if args.taxi_steps > 0:
+        bench_taxi(args.taxi_steps, args.repeats)
+
+
+def bench_taxi(steps: int, repeats: int) -> None:
+    """A ~1 000-block partition of ~10^5 transitions: projection, and OPI from scratch."""
+    env = gym.make("Taxi-v4")
+    store = collect_random(env, steps, seed=0)
+    model = from_toy_text(env)
+    labels = store_pair_labels(store, model, minimal_partition(model))
+    num_blocks = int(labels.max()) + 1
+
+    def make() -> DecisionTreeBlockClassifier:
+        return DecisionTreeBlockClassifier(6, observation_space=env.observation_space)
+
+    clf = make()
+    fit = best_of(repeats, lambda: clf.fit(store.observations, store.actions, labels, num_blocks, seed=0))
+    project = best_of(repeats, lambda: project_states(clf, store.next_observations, num_blocks, 0.0, 4096))
+    print(
+        f"\nTaxi-v4, {len(store)} transitions, {len(np.unique(labels))} exact blocks: tree fit {fit:.3f} s, "
+        f"State Projection of every next state {project:.3f} s ({len(store) / project:,.0f} states/s)"
+    )
+    start = time.perf_counter()
+    config = OPIConfig(max_blocks=1000, max_iterations=300, projection_batch_size=4096)
+    result = online_partition_iteration(store, make, config, seed=0)
+    seconds = time.perf_counter() - start
+    scores = score_partition(result.block_labels, labels)
+    print(
+        f"OPI with the tree, cap 1000: {result.num_blocks} blocks (exact on the visited pairs: "
+        f"{scores['reference_blocks']}, ARI {scores['ari']:.3f}), {len(result.trace)} classifier fits, "
         f"{seconds:.2f} s ({seconds / len(result.trace):.3f} s per iteration)"
     )
 

@@ -7,3 +7,7 @@ max_iterations: 50
 # "all" counts every transition against T_a (the paper's words); "confident" counts only
 # transitions whose next state is predicted with confidence >= T_c (the reference code).
 ta_counts: all
+# split: "exact" is the paper's split (deterministic dynamics); "test" splits a block only where a
+# G-test at level alpha says its pairs' (reward, next block) distributions differ (stochastic dynamics).
+split: exact
+alpha: 0.001

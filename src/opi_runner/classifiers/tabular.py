@@ -58,29 +58,49 @@ class TabularBlockClassifier(StateActionClassifier):
     def num_actions(self) -> int:
         return self._num_actions
 
-    def state_features(self, states: Observations) -> np.ndarray:
-        """``(n, F)`` float32 features of a batch of states."""
+    def _state_keys(self, states: Observations) -> np.ndarray:
+        """``(n, F')`` float32 compact rows that identify states: the observation rows, or the
+        state index (one column) for one-hot features (deduplicating these is cheap)."""
         if self._num_states is None:
             return obs_rows(states)
         index = np.asarray(states).reshape(-1).astype(np.int64) - self._state_offset
         if index.size and (index.min() < 0 or index.max() >= self._num_states):
             raise ValueError(f"state index outside [0, {self._num_states}) in the one-hot features")
-        features = np.zeros((len(index), self._num_states), dtype=np.float32)
-        features[np.arange(len(index)), index] = 1.0
+        return index.astype(np.float32)[:, None]
+
+    def _key_features(self, keys: np.ndarray) -> np.ndarray:
+        """State features of :meth:`_state_keys` rows."""
+        if self._num_states is None:
+            return keys
+        features = np.zeros((len(keys), self._num_states), dtype=np.float32)
+        features[np.arange(len(keys)), keys[:, 0].astype(np.int64)] = 1.0
         return features
 
-    def pair_features(self, states: Observations, actions: np.ndarray) -> np.ndarray:
-        """``(n, F + A)`` float32 features of ``(states[i], actions[i])``."""
+    def state_features(self, states: Observations) -> np.ndarray:
+        """``(n, F)`` float32 features of a batch of states."""
+        return self._key_features(self._state_keys(states))
+
+    def _checked_actions(self, states: Observations, actions: np.ndarray) -> np.ndarray:
         actions = np.asarray(actions, dtype=np.int64).reshape(-1)
         if obs_len(states) != len(actions):
             raise ValueError(f"{obs_len(states)} states but {len(actions)} actions")
         if actions.size and (actions.min() < 0 or actions.max() >= self._num_actions):
             raise ValueError(f"action outside [0, {self._num_actions})")
+        return actions
+
+    def _features(self, state_features: np.ndarray, actions: np.ndarray) -> np.ndarray:
         one_hot = np.zeros((len(actions), self._num_actions), dtype=np.float32)
         one_hot[np.arange(len(actions)), actions] = 1.0
-        return np.concatenate([self.state_features(states), one_hot], axis=1)
+        return np.concatenate([state_features, one_hot], axis=1)
+
+    def pair_features(self, states: Observations, actions: np.ndarray) -> np.ndarray:
+        """``(n, F + A)`` float32 features of ``(states[i], actions[i])``."""
+        actions = self._checked_actions(states, actions)
+        return self._features(self.state_features(states), actions)
 
     # ----------------------------------------------------------------- model
+    _weighted_fit = False  # fit distinct rows with counts as sample weights (estimators that take them)
+
     def _make_model(self, seed: int) -> ClassifierMixin:
         raise NotImplementedError
 
@@ -99,16 +119,33 @@ class TabularBlockClassifier(StateActionClassifier):
             raise ValueError("fit: no training pairs")
         if labels.min() < 0 or labels.max() >= num_blocks:
             raise ValueError(f"fit: labels must lie in [0, num_blocks={num_blocks})")
-        x = self.pair_features(states, actions)
-        self._model = self._make_model(seed)
+        inverse = None
+        if self._weighted_fit:
+            # Tabular data repeat (pair, label) rows constantly: fit each distinct row once,
+            # weighted by its count (the same impurities, so the same tree, at the cost of the
+            # distinct rows: Taxi's 10^5 transitions are 2 400 pairs).
+            actions = self._checked_actions(states, actions)
+            keys = self._state_keys(states)
+            rows = np.concatenate([keys, actions[:, None].astype(np.float32), labels[:, None].astype(np.float32)], 1)
+            distinct, inverse = unique_rows(rows)
+            width = keys.shape[1]
+            fit_x = self._features(self._key_features(distinct[:, :width]), distinct[:, width].astype(np.int64))
+            fit_y = distinct[:, -1].astype(np.int64)
+            fit_kwargs = {"sample_weight": np.bincount(inverse).astype(np.float64)}
+        else:
+            fit_x, fit_y, fit_kwargs = self.pair_features(states, actions), labels, {}
+        self._model = self._make_model(seed)  # after the checks: a refused fit leaves no half-made model
         with warnings.catch_warnings():
             # One row per pair (OPI's split test fits distinct pairs) has as many classes as
             # rows in places; scikit-learn then guesses "regression?", which it is not.
             warnings.filterwarnings("ignore", message="The number of unique classes is greater than 50%")
-            self._model.fit(x, labels)
+            self._model.fit(fit_x, fit_y, **fit_kwargs)
         self._columns = np.asarray(self._model.classes_, dtype=np.int64)
         self._num_blocks = int(num_blocks)
-        accuracy = float(np.mean(self._columns[self._raw_proba(x).argmax(axis=1)] == labels))
+        predicted = self._columns[self._raw_proba(fit_x).argmax(axis=1)]
+        if inverse is not None:
+            predicted = predicted[inverse]
+        accuracy = float(np.mean(predicted == labels))
         return {"accuracy": accuracy}
 
     def _proba_rows(self, x: np.ndarray) -> np.ndarray:
@@ -130,7 +167,8 @@ class TabularBlockClassifier(StateActionClassifier):
     def predict_all_actions(self, states: Observations) -> tuple[np.ndarray, np.ndarray]:
         a = self._num_actions
         # Tabular datasets repeat states a lot: score each distinct state once.
-        distinct, inverse = unique_rows(self.state_features(states))
+        distinct, inverse = unique_rows(self._state_keys(states))
+        distinct = self._key_features(distinct)
         m = len(distinct)
         # Row i * A + j is (state i, action j): all m * A pairs in one call.
         x = np.concatenate([np.repeat(distinct, a, axis=0), np.tile(np.eye(a, dtype=np.float32), (m, 1))], axis=1)
@@ -150,6 +188,8 @@ class TabularBlockClassifier(StateActionClassifier):
 class DecisionTreeBlockClassifier(TabularBlockClassifier):
     """scikit-learn ``DecisionTreeClassifier`` with its defaults (no class balancing, no
     calibration), ``random_state`` from the ``fit`` seed (SPEC 3)."""
+
+    _weighted_fit = True
 
     def _make_model(self, seed: int) -> ClassifierMixin:
         return DecisionTreeClassifier(random_state=int(seed) % 2**32)

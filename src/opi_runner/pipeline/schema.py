@@ -103,6 +103,8 @@ class ThresholdsConfig:
     max_blocks: int = 10
     max_iterations: int = 50
     ta_counts: str = "all"
+    split: str = "exact"  # "test": OPI's split test for stochastic dynamics (opi.OPIConfig)
+    alpha: float = 0.001  # level of the split test
 
 
 @dataclass
@@ -189,6 +191,9 @@ def validate(cfg: RunConfig) -> None:
     _at_least("thresholds.max_blocks", t.max_blocks, 2)
     _at_least("thresholds.max_iterations", t.max_iterations, 1)
     _one_of("thresholds.ta_counts", t.ta_counts, ("all", "confident"))
+    _one_of("thresholds.split", t.split, ("exact", "test"))
+    if not 0.0 < t.alpha < 1.0:
+        raise ConfigError(f"thresholds.alpha={t.alpha} is out of range; it must be in (0, 1)")
     _one_of("scale.name", cfg.scale.name, SCALES)
     _at_least("scale.pucks_cells", cfg.scale.pucks_cells, 1)
     for stage in cfg.stages:

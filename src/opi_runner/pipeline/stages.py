@@ -79,7 +79,7 @@ def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
 
 
 def exact_model_for(env_cfg: EnvConfig, env: Any):
-    """The env's enumerated deterministic model, or None where there is none."""
+    """The env's enumerated (deterministic or stochastic) model, or None where there is none."""
     from opi_runner.envs.exact_model import from_toy_text
 
     base = env.unwrapped
@@ -87,24 +87,20 @@ def exact_model_for(env_cfg: EnvConfig, env: Any):
     if env_cfg.id == "opi/BlocksWorld-v0":
         from opi_runner.envs.blocks_world import blocks_world_exact_model
 
-        if kwargs.get("failure_probability", 0.0) > 0:
-            return None
         return blocks_world_exact_model(
             base.goal_position,
             base.goal_height,
             base.num_blocks,
             base.num_positions,
             num_distractor_colors=int(kwargs.get("num_distractor_colors", 0)),
+            failure_probability=base.failure_probability,
         )
     if env_cfg.id == "opi/GridPucks-v0":
         from opi_runner.envs.grid_pucks import grid_pucks_exact_model
 
-        return grid_pucks_exact_model(base.num_cells, base.num_pucks)
+        return grid_pucks_exact_model(base.num_cells, base.num_pucks, base.failure_probability)
     if hasattr(base, "P"):
-        try:
-            return from_toy_text(env)
-        except ValueError:
-            return None
+        return from_toy_text(env)
     return None
 
 
@@ -334,6 +330,8 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
             max_iterations=t.max_iterations,
             ta_counts=t.ta_counts,
             projection_batch_size=cfg.classifier.projection_batch_size,
+            split=t.split,
+            alpha=t.alpha,
         )
         make_classifier = make_classifier_factory(cfg, env)
         if cfg.classifier.name == "drn" and cfg.classifier.cache_fits:
