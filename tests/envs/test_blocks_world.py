@@ -502,3 +502,29 @@ def test_copies_and_pickles_step_alike():
             assert (t_reward, t_terminated, t_truncated) == (reward, terminated, truncated)
         if terminated or truncated:
             break
+
+
+@pytest.mark.parametrize("task", [(0, 0), (2, 1), (3, 2)])
+def test_exact_model_with_failures_matches_the_env(task, models):
+    """Failure probability 0.2: every move that changes the configuration reaches the
+    deterministic model's next state w.p. 0.8 (its reward) and stays w.p. 0.2 (reward -1, the
+    goal is never entered by a failure); a no-op keeps one outcome. The same states."""
+    deterministic = models[task]
+    model = blocks_world_exact_model(*task, failure_probability=0.2)
+    np.testing.assert_array_equal(model.observations, deterministic.observations)
+    for s in np.flatnonzero(~model.terminal):
+        for a in range(16):
+            outcomes = {
+                (int(t), float(r)): p
+                for t, r, p in zip(model.next_state[s, a], model.reward[s, a], model.probability[s, a])
+                if p > 0
+            }
+            target, reward = int(deterministic.next_state[s, a]), float(deterministic.reward[s, a])
+            if target == s:
+                assert outcomes == {(s, -1.0): 1.0}
+            else:
+                assert outcomes == {(target, reward): pytest.approx(0.8), (int(s), -1.0): pytest.approx(0.2)}
+    # The stochastic optimum is below the deterministic one but above 0.8 of it per step.
+    values, exact = model.optimal_values(), deterministic.optimal_values()
+    live = ~model.terminal
+    assert np.all(values[live] < exact[live]) and np.all(values[live] > exact[live] - 2.0)

@@ -404,3 +404,31 @@ def test_copies_and_pickles_step_alike():
             assert (t_reward, t_terminated, t_truncated) == (reward, terminated, truncated)
         if terminated or truncated:
             break
+
+
+def test_failure_probability_and_its_exact_model():
+    """A failed action is a no-op: with p = 1 nothing changes; with p = 0.25 about a quarter
+    of the picks fail; the exact model gives each state-changing action a 0.2 stay outcome."""
+    env = GridPucksEnv(failure_probability=1.0)
+    obs, _ = env.reset(seed=0)
+    for action in range(16):
+        assert np.array_equal(env.step(action)[0], obs)
+    env = GridPucksEnv(failure_probability=0.25, max_steps=10_000)
+    obs, _ = env.reset(seed=0)
+    cell = int(np.flatnonzero(obs[:-1])[0])
+    failures = 0
+    for _ in range(2000):
+        before = env.step(cell)[0]  # pick, then place back on the same cell
+        failures += int(before[-1] == 0)
+        while env.step(cell)[0][-1] != 0:
+            pass
+    assert 0.2 < failures / 2000 < 0.3
+    with pytest.raises(ValueError, match="failure_probability"):
+        GridPucksEnv(failure_probability=2.0)
+    model = grid_pucks_exact_model(failure_probability=0.2)
+    base = grid_pucks_exact_model()
+    live = ~model.terminal
+    changes = base.next_state[live] != np.flatnonzero(live)[:, None]
+    stays = (model.next_state[live] == np.flatnonzero(live)[:, None, None]) & (model.probability[live] > 0)
+    np.testing.assert_allclose(np.where(stays, model.probability[live], 0).sum(axis=-1)[changes], 0.2)
+    assert np.all(np.where(stays, model.probability[live], 0).sum(axis=-1)[~changes] == 1.0)
