@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +46,6 @@ import gymnasium as gym
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from tqdm.auto import tqdm
 
 from opi_runner.classifiers import DecisionTreeBlockClassifier, NearestNeighbourBlockClassifier
 from opi_runner.envs.blocks_world import BlocksWorldEnv
@@ -61,6 +59,7 @@ from opi_runner.homomorphism import (
     store_pair_labels,
 )
 from opi_runner.opi import OPIConfig, online_partition_iteration
+from opi_runner.progress import progress_bar
 from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
 
 CLASSIFIERS = {"tree": DecisionTreeBlockClassifier, "nn": NearestNeighbourBlockClassifier}
@@ -259,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(p, h, s, seed) for s in args.steps for seed in args.seeds for p, h in TASKS]
     rows = [
         run_one(p, h, s, seed, args.classifier, args.ta, args.failure_probability, args.split, args.alpha)
-        for p, h, s, seed in tqdm(jobs, desc="tasks", disable=not sys.stderr.isatty())
+        for p, h, s, seed in progress_bar(jobs, desc="tasks")
     ]
     setting = ""
     if args.failure_probability > 0 or args.split != "exact":

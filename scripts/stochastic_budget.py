@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
-from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blocks_world_budget as budget  # noqa: E402  (the shared study code)
@@ -31,6 +30,7 @@ from opi_runner.classifiers import DecisionTreeBlockClassifier  # noqa: E402
 from opi_runner.envs.exact_model import from_toy_text  # noqa: E402
 from opi_runner.homomorphism import minimal_partition  # noqa: E402
 from opi_runner.opi import OPIConfig  # noqa: E402
+from opi_runner.progress import progress_bar  # noqa: E402
 
 MAPS = ("4x4", "8x8")
 
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     config = OPIConfig(max_blocks=args.max_blocks, projection_batch_size=4096, split=args.split, alpha=args.alpha)
     jobs = [(m, s, seed) for m in args.maps for s in args.steps for seed in args.seeds]
     rows = []
-    for map_name, steps, seed in tqdm(jobs, desc="runs", disable=not sys.stderr.isatty()):
+    for map_name, steps, seed in progress_bar(jobs, desc="runs"):
         case = frozen_lake_case(map_name)
         space = case.make_env().observation_space
 
