@@ -253,3 +253,20 @@ def test_state_index_and_bad_models():
             **{**ok, "next_state": np.zeros((3, 2, 1), np.int64), "reward": np.zeros((3, 2, 1))},
             probability=np.full((3, 2, 1), 0.5),
         )
+
+
+def test_policy_values_and_finite_horizons():
+    """The greedy policy of the optimal Q is worth the optimum; with a horizon, a chain of
+    1 -> 2 -> goal is worth 1 from state 1 within 2 steps and 0 within 1 step."""
+    model = from_toy_text(gym.make("FrozenLake-v1", is_slippery=True))
+    q = model.optimal_q(gamma=0.9)
+    live = ~model.terminal
+    pi = np.zeros(q.shape)
+    pi[np.flatnonzero(live), q[live].argmax(axis=1)] = 1.0
+    np.testing.assert_allclose(model.policy_values(pi, gamma=0.9), model.optimal_values(gamma=0.9), atol=1e-6)
+    chain = stochastic_model(np.arange(3), [[[(1.0, 1, 0.0)]], [[(1.0, 2, 1.0)]], None], 1, [0])
+    np.testing.assert_array_equal(chain.policy_values(np.ones((3, 1)), horizon=1), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(chain.policy_values(np.ones((3, 1)), horizon=2), [1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(chain.optimal_values(tol=0, max_iter=1), [0.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="action_probabilities"):
+        chain.policy_values(np.ones((3, 2)))
