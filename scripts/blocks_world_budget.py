@@ -170,7 +170,7 @@ def run_one(
     ta: int = 0,
     failure_probability: float = 0.0,
     split: str = "exact",
-    alpha: float = 1e-3,
+    alpha: float = 1e-6,
 ) -> dict[str, float]:
     """Collect, partition, score and plan for one blocks-world task, budget and seed."""
     config = OPIConfig(ta=ta, max_blocks=100, projection_batch_size=4096, split=split, alpha=alpha)
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--split", choices=["exact", "test"], default="exact", help="OPI split rule (test: for stochastic dynamics)"
     )
-    parser.add_argument("--alpha", type=float, default=1e-3, help="level of the split test (--split test)")
+    parser.add_argument("--alpha", type=float, default=1e-6, help="level of the split test (--split test)")
     parser.add_argument("--out", type=Path, default=Path("results/blocks_world_budget"))
     args = parser.parse_args(argv)
     if min(args.steps) < 1:

@@ -9,4 +9,4 @@ ta_counts: all
 # split: "exact" is the paper's split (deterministic dynamics); "test" splits a block only where a
 # G-test at level alpha says its pairs' (reward, next block) distributions differ (stochastic dynamics).
 split: exact
-alpha: 0.001
+alpha: 1.0e-6

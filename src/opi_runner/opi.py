@@ -25,8 +25,11 @@ goal pays -1): rewards are part of the compared outcome. The G-test is chosen be
 likelihood-ratio test for exactly this multinomial homogeneity question, so its statistic adds
 up over categories and blocks and it needs no per-category tuning; Fisher's exact test does not
 scale to tables of hundreds of members, and the chi-squared approximation that both tests share
-is kept honest by a small ``alpha`` (default 1e-3: true differences in these worlds give
-p-values below 1e-10 at a few dozen samples per pair).
+is kept honest by a small ``alpha``. Default 1e-6: ``alpha`` bounds the chance of a false split
+per block and round, a run makes hundreds of such tests (70 blocks x 9 rounds in blocks world),
+and one false split cascades (it changes the keys of every state with that pair), so at 1e-3
+about one blocks-world run in 30 over-split to the cap (the four such runs were exact at 1e-6); true
+differences here give p-values far below 1e-6 at a few dozen samples per pair.
 
 What the test split does not do: where pairs never repeat (the continuous pucks world, whose
 every observation is new), every member is a single transition, the homogeneity test has as
@@ -86,7 +89,7 @@ class OPIConfig:
     ta_counts: TaCounts = "all"
     projection_batch_size: int = 256
     split: SplitRule = "exact"
-    alpha: float = 1e-3
+    alpha: float = 1e-6
 
     def __post_init__(self) -> None:
         if isinstance(self.ta, bool) or not isinstance(self.ta, (int, np.integer)) or self.ta < 0:

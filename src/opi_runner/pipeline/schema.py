@@ -106,7 +106,7 @@ class ThresholdsConfig:
     max_iterations: int = 50
     ta_counts: str = "all"
     split: str = "exact"  # "test": OPI's split test for stochastic dynamics (opi.OPIConfig)
-    alpha: float = 0.001  # level of the split test
+    alpha: float = 1.0e-6  # level of the split test
 
 
 @dataclass
