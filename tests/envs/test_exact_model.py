@@ -270,3 +270,9 @@ def test_policy_values_and_finite_horizons():
     np.testing.assert_array_equal(chain.optimal_values(tol=0, max_iter=1), [0.0, 1.0, 0.0])
     with pytest.raises(ValueError, match="action_probabilities"):
         chain.policy_values(np.ones((3, 2)))
+
+
+def test_policy_values_with_unit_rewards_is_the_expected_length():
+    """One action that ends the episode w.p. 1/4 per step: the expected length is 4."""
+    model = stochastic_model(np.arange(2), [[[(0.25, 1, 1.0), (0.75, 0, 0.0)]], None], 1, [0])
+    np.testing.assert_allclose(model.policy_values(np.ones((2, 1)), rewards=1.0), [4.0, 0.0], atol=1e-6)

@@ -135,7 +135,12 @@ class ExactModel:
         return np.where(self.terminal, 0.0, q.max(axis=1, initial=-np.inf, where=~self.terminal[:, None]))
 
     def policy_values(
-        self, action_probabilities: np.ndarray, horizon: int | None = None, gamma: float = 1.0, tol: float = 1e-9
+        self,
+        action_probabilities: np.ndarray,
+        horizon: int | None = None,
+        gamma: float = 1.0,
+        tol: float = 1e-9,
+        rewards: np.ndarray | float | None = None,
     ) -> np.ndarray:
         """Expected return of a stationary policy from each state (0 for terminal states).
 
@@ -143,13 +148,17 @@ class ExactModel:
             (terminal rows are ignored).
         :param horizon: return over at most this many steps (an env's time limit), exactly;
             None: iterate to convergence (``tol``), for policies that end episodes surely.
+        :param rewards: other rewards per outcome (broadcast to ``(S, A, B)``) instead of the
+            model's: ``rewards=1.0`` gives the expected episode length (Figure 3's optimal reward
+            per step under failures is E[return] / E[length] of the optimal policy).
         """
         pi = np.asarray(action_probabilities, dtype=np.float64)
         if pi.shape != self.next_state.shape[:2]:
             raise ValueError(f"action_probabilities must have shape {self.next_state.shape[:2]}, got {pi.shape}")
         nxt = self.outcome_states
         safe = np.where(nxt >= 0, nxt, 0)
-        p, r = self.outcome_probabilities, self.outcome_rewards
+        p = self.outcome_probabilities
+        r = self.outcome_rewards if rewards is None else np.broadcast_to(np.asarray(rewards, dtype=np.float64), p.shape)
         continues = ~self.terminal[safe] & (nxt >= 0)
         live = ~self.terminal
         values = np.zeros(self.num_states)
