@@ -8,15 +8,9 @@ imports torch.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Optional
 
-import numpy as np
-
-
-def check_int(name: str, value: Any, minimum: int) -> None:
-    """ValueError naming ``name`` unless ``value`` is an integer >= ``minimum``."""
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+from opi_runner.checks import check_int
 
 
 @dataclass(frozen=True)

@@ -25,24 +25,23 @@ if TYPE_CHECKING:
 def _blocks_world(base: Any) -> ExactModel | None:
     from opi_runner.envs.blocks_world import blocks_world_exact_model
 
-    if base.failure_probability > 0:
-        return None  # stochastic: no deterministic model
     return blocks_world_exact_model(
         base.goal_position,
         base.goal_height,
         base.num_blocks,
         base.num_positions,
         num_distractor_colors=base.num_distractor_colors,
+        failure_probability=base.failure_probability,
     )
 
 
 def _grid_pucks(base: Any) -> ExactModel:
     from opi_runner.envs.grid_pucks import grid_pucks_exact_model
 
-    return grid_pucks_exact_model(base.num_cells, base.num_pucks)
+    return grid_pucks_exact_model(base.num_cells, base.num_pucks, base.failure_probability)
 
 
-# Gymnasium id -> builder of the enumerated deterministic model from the unwrapped env (None:
+# Gymnasium id -> builder of the enumerated (deterministic or stochastic) model from the unwrapped env (None:
 # this configuration has none). Unlisted envs with a toy-text ``P`` table get one from it.
 EXACT_MODELS: dict[str, Callable[[Any], ExactModel | None]] = {
     "opi/BlocksWorld-v0": _blocks_world,
@@ -58,10 +57,7 @@ def exact_model_for(env_id: str, env: gym.Env) -> ExactModel | None:
     if env_id in EXACT_MODELS:
         return EXACT_MODELS[env_id](base)
     if hasattr(base, "P"):
-        try:
-            return from_toy_text(env)
-        except ValueError:  # a stochastic toy-text env
-            return None
+        return from_toy_text(env)  # stochastic P too (slippery FrozenLake)
     return None
 
 
