@@ -40,8 +40,12 @@ def test_run_names_carry_only_what_varies() -> None:
 
 def test_compose_error_names_the_key_it_may_have_meant() -> None:
     exc = RuntimeError("Could not override 'tc'.\nTo append to your config use +tc=0.0")
-    text = sweep.compose_error(["cache_dir=/x", "tc=0.0"], exc, ["thresholds.ta", "thresholds.tc", "seed"])
-    assert text == "the grid point 'tc=0.0' does not compose: tc is not a config key; did you mean thresholds.tc?"
+    text = sweep.compose_error(["cache_dir=/x", "tc=0.0"], exc)
+    # One wording for an unknown key, in sweeps and single runs alike (schema.unknown_key_error).
+    assert text.startswith(
+        "the grid point 'tc=0.0' does not compose: tc is not a setting; the top-level settings are: "
+    )
+    assert text.endswith("(did you mean thresholds.tc?)")
 
 
 def test_identity_leaves_out_where_a_job_logs_and_caches() -> None:

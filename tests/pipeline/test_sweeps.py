@@ -197,13 +197,14 @@ def test_bad_values_become_failed_children_that_never_ran(runner) -> None:
 
 
 def test_a_grid_that_does_not_compose_leaves_nothing(runner) -> None:
-    for args, hint in (
-        (("thresholds.ta=0,5", "tc=0.0,0.9"), "tc is not a config key; did you mean thresholds.tc?"),
-        (("env=blocksworld,grid_pucks",), "Available options in 'env': blocks_world"),
+    for args, hints in (
+        (("thresholds.ta=0,5", "tc=0.0,0.9"), ("tc is not a setting; the top-level", "did you mean thresholds.tc?")),
+        (("env=blocksworld,grid_pucks",), ("Available options in 'env': blocks_world",)),
     ):
         proc = runner("-m", *BLOCKS, *args, check=False)
         assert proc.returncode == 2, proc.stderr
-        assert proc.stderr.startswith("error: ") and hint in proc.stderr and "Traceback" not in proc.stderr
+        assert proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+        assert all(hint in proc.stderr for hint in hints), proc.stderr
         assert not (runner.tmp / "mlflow.db").exists()  # no store, no parent
 
 

@@ -30,10 +30,19 @@ def joined_sweep_hint(argv: Sequence[str]) -> str | None:
         args = [a if a != arg else fixed for a in argv if a not in ("-m", "--multirun")]
         return (
             f"error: '{arg}' puts two keys in one argument. Hydra sweeps one key per argument:\n"
-            f"    python run.py -m {' '.join(args)}\n"
+            f"    {_interpreter()} run.py -m {' '.join(args)}\n"
             f"(every combination of the listed values runs as one job of the grid)"
         )
     return None
+
+
+def _interpreter() -> str:
+    """How to name this Python in a suggested command: ``.venv/bin/python`` when it lives below
+    the current directory (the README's form), else ``python`` (an activated environment)."""
+    import os
+
+    relative = os.path.relpath(sys.executable)
+    return relative if not relative.startswith("..") and not os.path.isabs(relative) else "python"
 
 
 def _first_line(text: str) -> str:

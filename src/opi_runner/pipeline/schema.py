@@ -16,6 +16,7 @@ key (``collect.dqn.gamma``) and what is allowed. Nothing here imports torch.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import re
 import typing
 from dataclasses import dataclass, field, fields
@@ -271,7 +272,8 @@ def unknown_key_error(key: str) -> ConfigError:
     where = f"{'.'.join(group)} has" if group else "the top-level settings are"
     message = f"{key} is not a setting; {where}: {', '.join(_fields(schema))}"
     last = key.rsplit(".", 1)[-1]
-    similar = [k for k in setting_keys() if k.rsplit(".", 1)[-1] == last and k != key]
+    keys = setting_keys()
+    similar = [k for k in keys if k.rsplit(".", 1)[-1] == last and k != key] or difflib.get_close_matches(key, keys, 3)
     if similar:
         message += f" (did you mean {' or '.join(similar)}?)"
     return ConfigError(message)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import difflib
 import io
 import logging
 import math
@@ -30,7 +29,7 @@ import os
 import re
 import signal
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,7 +102,7 @@ def _quote(value: str) -> str:
 _NOISE = ("full_key:", "object_type=", "reference_type=", "To append to your config", "Set the environment variable")
 
 
-def compose_error(overrides: Sequence[str], exc: BaseException | None, known_keys: Sequence[str] = ()) -> str:
+def compose_error(overrides: Sequence[str], exc: BaseException | None) -> str:
     """Hydra's composition error on one line, naming the grid point (without where-to-log
     overrides); an unknown key gets the config keys it may have meant."""
     point = " ".join(o for o in overrides if not split_override(o)[0].startswith(WHERE))
@@ -123,10 +122,9 @@ def compose_error(overrides: Sequence[str], exc: BaseException | None, known_key
     message = "; ".join(parts)
     unknown = re.search(r"Could not override '([^']+)'", message)
     if unknown:
-        key = unknown[1]
-        leaf = key.rsplit(".", 1)[-1]
-        near = [k for k in known_keys if k.rsplit(".", 1)[-1] == leaf] or difflib.get_close_matches(key, known_keys, 3)
-        message = f"{key} is not a config key" + (f"; did you mean {' or '.join(near)}?" if near else "")
+        from opi_runner.pipeline.schema import unknown_key_error
+
+        message = str(unknown_key_error(unknown[1]))
     return f"the grid point '{point}' does not compose: {message}"
 
 
@@ -214,25 +212,12 @@ def ui_link(experiment_id: str, run_id: str) -> str:
     return f"http://127.0.0.1:5000/#/experiments/{experiment_id}/runs/{run_id}?workflowType=machine_learning"
 
 
-@contextlib.contextmanager
-def _terminate_on_signals() -> Iterator[None]:
-    """SIGTERM -> end the jobs' processes, then raise SweepTerminated (main thread only)."""
+def _end_jobs_once() -> None:
+    """The sweep's SIGTERM: end the jobs' processes, once even if signalled again."""
     from opi_runner.pipeline import liveness
 
-    def handler(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one shutdown, even if signalled again
-        liveness.end_descendants()
-        raise SweepTerminated(f"signal {signum}")
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    liveness.end_descendants()
 
 
 class OpiSweeper(Sweeper):
@@ -266,7 +251,7 @@ class OpiSweeper(Sweeper):
             parsed = OverridesParser.create(config_loader=self.hydra_context.config_loader).parse_overrides(params)
             grid = [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
         except Exception as exc:  # noqa: BLE001 - Hydra's parser and sweep errors
-            _refuse(compose_error(params, exc, self._known_keys()))
+            _refuse(compose_error(params, exc))
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         varying = varying_keys(grid)
         points = [self._check(job, run_name(job, varying)) for job in grid]
@@ -293,15 +278,6 @@ class OpiSweeper(Sweeper):
             self._experiments[(uri, name)] = tracking.setup_experiment(uri, artifact_root, name)
         return self._experiments[(uri, name)]
 
-    def _known_keys(self) -> list[str]:
-        """Every key of the composed config (what an unknown key may have meant)."""
-        from opi_runner.pipeline.tracking import flatten
-
-        tree = OmegaConf.to_container(self.config, resolve=False)
-        assert isinstance(tree, dict)
-        tree.pop("hydra", None)
-        return sorted(flatten(tree))
-
     def _check(self, overrides: list[str], name: str) -> GridPoint:
         """Compose and validate one grid point (no compute); refuse the sweep if it cannot compose."""
         from hydra.core.hydra_config import HydraConfig
@@ -319,7 +295,7 @@ class OpiSweeper(Sweeper):
                 del cfg["hydra"]
             resolved = OmegaConf.to_container(cfg, resolve=True)
         except Exception as exc:  # noqa: BLE001 - composition errors of every kind
-            _refuse(compose_error(overrides, exc, self._known_keys()))
+            _refuse(compose_error(overrides, exc))
         point.digest = tracking.config_hash(tracking.job_identity(resolved))
         t = cfg.tracking
         if t.enabled:
@@ -330,7 +306,7 @@ class OpiSweeper(Sweeper):
         except ConfigError as exc:
             point.status, point.error = "FAILED", f"error: {exc}"
         except Exception as exc:  # noqa: BLE001 - structural errors omegaconf finds late
-            _refuse(compose_error(overrides, exc, self._known_keys()))
+            _refuse(compose_error(overrides, exc))
         return point
 
     def _run(self, points: list[GridPoint], varying: list[str], sweep_dir: Path) -> Any:
@@ -376,7 +352,7 @@ class OpiSweeper(Sweeper):
         returns = []
         beat = tracking.heartbeat(uri, parent) if parent else contextlib.nullcontext()
         try:
-            with _terminate_on_signals(), beat:
+            with tracking.sigterm_as_exception(SweepTerminated, before=_end_jobs_once), beat:
                 returns = self._launch(pending, parent)
         except (SweepTerminated, KeyboardInterrupt, tracking.JobTerminated) as exc:
             interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"

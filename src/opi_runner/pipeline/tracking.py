@@ -18,7 +18,7 @@ import subprocess
 import tempfile
 import time
 import traceback
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -312,11 +312,16 @@ class NullTracker(Tracker):
 
 
 @contextlib.contextmanager
-def sigterm_as_exception() -> Iterator[None]:
-    """Turn SIGTERM into :class:`JobTerminated` for the duration (main thread only)."""
+def sigterm_as_exception(
+    exception: type[BaseException] = JobTerminated, before: Callable[[], None] | None = None
+) -> Iterator[None]:
+    """Turn SIGTERM into ``exception`` for the duration (main thread only), calling ``before``
+    first (the sweep ends its jobs' processes there)."""
 
     def handler(signum: int, frame: Any) -> None:
-        raise JobTerminated(f"signal {signum}")
+        if before is not None:
+            before()
+        raise exception(f"signal {signum}")
 
     try:
         previous = signal.signal(signal.SIGTERM, handler)
