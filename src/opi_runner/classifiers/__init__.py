@@ -7,11 +7,9 @@ nor scikit-learn.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.classifiers.drn_config import DRNConfig
+from opi_runner.lazy import lazy_getattr
 
 # name -> module holding it, imported on first access (PEP 562).
 _LAZY: dict[str, str] = {
@@ -28,7 +26,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -10,11 +10,9 @@ pays for torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
 from opi_runner.dqn.config import DQNConfig
 from opi_runner.dqn.layers import PAPER_CONV_LAYERS, conv_layers_with_output_stride, validate_conv_layers
+from opi_runner.lazy import lazy_getattr
 
 # name -> module holding it, imported on first access (PEP 562).
 _LAZY: dict[str, str] = {
@@ -30,7 +28,4 @@ _LAZY: dict[str, str] = {
 __all__ = ["PAPER_CONV_LAYERS", "DQNConfig", "conv_layers_with_output_stride", "validate_conv_layers", *_LAZY]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -22,30 +22,11 @@ if TYPE_CHECKING:
 
 
 # ----------------------------------------------------------------------------- exact models
-def _blocks_world(base: Any) -> ExactModel | None:
-    from opi_runner.envs.blocks_world import blocks_world_exact_model
-
-    return blocks_world_exact_model(
-        base.goal_position,
-        base.goal_height,
-        base.num_blocks,
-        base.num_positions,
-        num_distractor_colors=base.num_distractor_colors,
-        failure_probability=base.failure_probability,
-    )
-
-
-def _grid_pucks(base: Any) -> ExactModel:
-    from opi_runner.envs.grid_pucks import grid_pucks_exact_model
-
-    return grid_pucks_exact_model(base.num_cells, base.num_pucks, base.failure_probability)
-
-
 # Gymnasium id -> builder of the enumerated (deterministic or stochastic) model from the unwrapped env (None:
 # this configuration has none). Unlisted envs with a toy-text ``P`` table get one from it.
 EXACT_MODELS: dict[str, Callable[[Any], ExactModel | None]] = {
-    "opi/BlocksWorld-v0": _blocks_world,
-    "opi/GridPucks-v0": _grid_pucks,
+    "opi/BlocksWorld-v0": lambda base: base.exact_model(),
+    "opi/GridPucks-v0": lambda base: base.exact_model(),
 }
 
 

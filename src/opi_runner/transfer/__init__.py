@@ -13,9 +13,7 @@ validated without them.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
+from opi_runner.lazy import lazy_getattr
 from opi_runner.transfer.config import METHODS, TransferConfig
 from opi_runner.transfer.metrics import steps_to_success_rate
 
@@ -36,7 +34,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)
