@@ -60,7 +60,10 @@ def first_of_each_sweep(args: list[str]) -> list[str]:
     return single
 
 
-COMMANDS = readme_commands()
+# Hydra's own flags (``--help``, ``--cfg``) are Hydra's to answer.
+COMMANDS = [
+    c for c in readme_commands() if not any(a.startswith("--") and a != "--multirun" for a in shlex.split(c[1]))
+]
 
 
 def test_the_readme_has_commands() -> None:
@@ -95,8 +98,6 @@ def check(argv: list[str], tmp_path: Path) -> None:
 @pytest.mark.parametrize("line, args, shown_error", COMMANDS, ids=[f"README:{c[0]}" for c in COMMANDS])
 def test_readme_command_runs_as_shown(line: int, args: str, shown_error: str | None, tmp_path: Path) -> None:
     argv = [a for a in shlex.split(args) if a not in ("-m", "--multirun")]
-    if any(a.startswith("-") for a in argv):
-        pytest.skip("Hydra's own flags (--help, --cfg)")
     if shown_error is not None:
         hint = cli.joined_sweep_hint(argv)
         if hint is not None:
