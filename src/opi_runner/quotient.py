@@ -23,8 +23,8 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from opi_runner.checks import episode_success
 from opi_runner.classifiers.base import StateActionClassifier
+from opi_runner.episodes import episode_success
 from opi_runner.opi import OPIResult
 from opi_runner.progress import progress_bar
 

@@ -28,7 +28,7 @@ from sklearn.metrics import balanced_accuracy_score
 from sklearn.model_selection import train_test_split
 from torch import nn
 
-from opi_runner.checks import check_int
+from opi_runner.arguments import check_int
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.classifiers.drn_config import DRNConfig
 from opi_runner.memory_format import memory_format_for_channels

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from opi_runner.checks import check_int
+from opi_runner.arguments import check_int
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 
-from opi_runner.checks import episode_success
 from opi_runner.dqn.config import DQNConfig
 from opi_runner.dqn.policy import FCNDQNPolicy
+from opi_runner.episodes import episode_success
 from opi_runner.experience import TransitionStore
 
 # Loss and epsilon series are thinned to about this many points (MLflow logs each one).

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from opi_runner.checks import check_int, check_probability
+from opi_runner.arguments import check_int, check_probability
 from opi_runner.envs.exact_model import ExactModel, with_failures
 from opi_runner.envs.tables import LazyTransitionTable, TableWorldEnv, read_only
 

@@ -16,7 +16,7 @@ from typing import Any, Generic, TypeVar
 import gymnasium as gym
 import numpy as np
 
-from opi_runner.checks import check_int, check_probability
+from opi_runner.arguments import check_int, check_probability
 
 State = TypeVar("State", bound=Hashable)
 

@@ -40,9 +40,9 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file
 
-from opi_runner.checks import episode_success
 from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
+from opi_runner.episodes import episode_success
 from opi_runner.quotient import QuotientMDP
 from opi_runner.transfer.config import METHODS, TransferConfig
 from opi_runner.transfer.metrics import required_successes, steps_to_success_rate

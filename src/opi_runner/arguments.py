@@ -1,8 +1,7 @@
-"""Small checks shared by the algorithm modules: argument validation and episode success."""
+"""Argument checks shared by the algorithm modules (a ValueError naming the argument)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -26,11 +25,3 @@ def check_probability(name: str, value: Any) -> float:
     if isinstance(value, bool) or not 0.0 <= p <= 1.0:
         raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
     return p
-
-
-def episode_success(info: Mapping[str, Any], terminated: bool, reward: float) -> bool:
-    """Whether an episode that just ended succeeded: ``info["is_success"]`` when the env
-    reports it, else a termination with a positive last reward (toy-text envs)."""
-    if "is_success" in info:
-        return bool(info["is_success"])
-    return bool(terminated and reward > 0)
