@@ -47,9 +47,9 @@ class Runner:
         return proc
 
     def runs(self, experiment: str = "opi-runner"):
-        import mlflow
+        from opi_runner.pipeline.tracking import open_client
 
-        client = mlflow.MlflowClient(self.uri)
+        client = open_client(self.uri)  # waits while a job is still creating the store
         exp = client.get_experiment_by_name(experiment)
         assert exp is not None, "experiment was not created"
         return client.search_runs([exp.experiment_id], max_results=1000)

@@ -108,6 +108,8 @@ def test_sigterm_ends_the_run_killed(runner) -> None:
                 runs = []
             if runs and runs[0].info.status == "RUNNING":
                 break
+            if proc.poll() is not None:
+                raise AssertionError(f"the job ended before its run started:\n{proc.stdout.read()[-3000:]}")
             time.sleep(0.5)
         else:
             raise AssertionError("the run never started")

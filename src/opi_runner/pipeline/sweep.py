@@ -435,7 +435,6 @@ class OpiSweeper(Sweeper):
         self, points: list[GridPoint], parent: str | None, experiment_id: str | None, interrupted: str | None
     ) -> str:
         """Print the table, log it on the parent, end the parent."""
-        import mlflow
 
         from opi_runner.pipeline import tracking
 
@@ -446,7 +445,7 @@ class OpiSweeper(Sweeper):
             return "FINISHED" if not counts["FAILED"] + counts["KILLED"] else "FAILED"
         assert self.config is not None
         uri = str(self.config.tracking.uri)
-        client = mlflow.MlflowClient(uri)
+        client = tracking.open_client(uri)
         tracking._retry(client.log_text, parent, summary_csv(points), "summary.csv")
         tracking._retry(client.log_text, parent, summary_markdown(points, experiment_id) + "\n", "summary.md")
         tracking._retry(client.set_tag, parent, "mlflow.note.content", summary_markdown(points, experiment_id))

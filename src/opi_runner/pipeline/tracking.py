@@ -48,6 +48,32 @@ def _retry(fn, *args, **kwargs):
     raise AssertionError("unreachable")
 
 
+_READY: set[str] = set()
+
+
+def open_client(uri: str):
+    """An ``MlflowClient`` for ``uri`` whose store is fully created.
+
+    MLflow builds a sqlite store's tables on first contact from any process; two processes
+    doing so at once (a job and a reader polling for its run, two jobs on a fresh store) race
+    on the schema migration and one of them is left with a broken store. A lock file beside
+    the database serialises that first contact; later calls in the process skip it.
+    """
+    import fcntl
+
+    import mlflow
+
+    if uri in _READY or not uri.startswith("sqlite:///"):
+        return mlflow.MlflowClient(uri)
+    database = Path(uri.removeprefix("sqlite:///"))
+    database.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{database}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        made = mlflow.MlflowClient(uri)  # creates or migrates the tables
+    _READY.add(uri)
+    return made
+
+
 def artifacts_beside(uri: str) -> str:
     """Default artifact root: ``mlruns/`` in the directory of a sqlite store (so a store moved
     elsewhere takes its artifacts along); empty for a server, which decides itself."""
@@ -64,8 +90,8 @@ def setup_experiment(uri: str, artifact_root: str, experiment: str) -> str:
     import mlflow
 
     mlflow.set_tracking_uri(uri)
-    client = mlflow.MlflowClient(uri)
-    found = _retry(client.get_experiment_by_name, experiment)
+    store = open_client(uri)
+    found = _retry(store.get_experiment_by_name, experiment)
     if found is not None:
         return found.experiment_id
     location = None
@@ -73,9 +99,9 @@ def setup_experiment(uri: str, artifact_root: str, experiment: str) -> str:
         Path(artifact_root).mkdir(parents=True, exist_ok=True)
         location = Path(artifact_root, experiment).resolve().as_uri()
     try:
-        return _retry(client.create_experiment, experiment, artifact_location=location)
+        return _retry(store.create_experiment, experiment, artifact_location=location)
     except Exception:  # noqa: BLE001 - another process created it first
-        return _retry(client.get_experiment_by_name, experiment).experiment_id
+        return _retry(store.get_experiment_by_name, experiment).experiment_id
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -122,9 +148,8 @@ def git_state(root: Path) -> dict[str, str]:
 
 def find_finished(uri: str, experiment_id: str, digest: str) -> str | None:
     """Id of a FINISHED run with this config hash, if any."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     runs = _retry(
         client.search_runs,
         [experiment_id],
@@ -136,9 +161,8 @@ def find_finished(uri: str, experiment_id: str, digest: str) -> str | None:
 
 def finished_by_hash(uri: str, experiment_id: str) -> dict[str, Any]:
     """The latest FINISHED run of every config hash in an experiment (one query for a grid)."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     runs = _retry(
         client.search_runs,
         [experiment_id],
@@ -151,9 +175,8 @@ def finished_by_hash(uri: str, experiment_id: str) -> dict[str, Any]:
 
 def children_of(uri: str, parent_run_id: str) -> list:
     """Every child run of a parent run."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     parent = _retry(client.get_run, parent_run_id)
     return _retry(
         client.search_runs,
@@ -177,11 +200,10 @@ def owner_tags() -> dict[str, str]:
 @contextlib.contextmanager
 def heartbeat(uri: str, run_id: str) -> Iterator[None]:
     """Refresh the run's heartbeat tag while the block runs."""
-    import mlflow
 
     from opi_runner.pipeline import liveness
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     with liveness.heartbeat(lambda: client.set_tag(run_id, liveness.HEARTBEAT_TAG, str(int(time.time())))):
         yield
 
@@ -189,11 +211,10 @@ def heartbeat(uri: str, run_id: str) -> Iterator[None]:
 def reap_stale_runs(uri: str, experiment_id: str, now: float | None = None) -> list[str]:
     """End KILLED every RUNNING run whose process is gone: a dead pid on this host, or (from
     another host, or without the tags) no heartbeat for ``liveness.STALE_SECONDS``."""
-    import mlflow
 
     from opi_runner.pipeline import liveness
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     now = time.time() if now is None else now
     running = _retry(
         client.search_runs, [experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=50_000
@@ -218,9 +239,8 @@ def reap_stale_runs(uri: str, experiment_id: str, now: float | None = None) -> l
 
 def kill_running_children(uri: str, parent_run_id: str) -> list[str]:
     """End KILLED the parent's children still RUNNING (their process was just ended)."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     killed = [r.info.run_id for r in children_of(uri, parent_run_id) if r.info.status == "RUNNING"]
     for run_id in killed:
         _retry(client.set_terminated, run_id, "KILLED")
@@ -237,9 +257,8 @@ def record_failed_run(
 ) -> str:
     """A FAILED run for a job that failed before its run opened (bad value, failed preflight):
     the error as the ``opi.error`` tag and ``error.txt``, nothing computed."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     all_tags = {**tags, ERROR_TAG: error[:5000]}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
@@ -267,9 +286,8 @@ class MlflowTracker(Tracker):
     """Logs to the active MLflow run, batching per-step series."""
 
     def __init__(self, uri: str, run_id: str) -> None:
-        import mlflow
 
-        self.client = mlflow.MlflowClient(uri)
+        self.client = open_client(uri)
         self.run_id = run_id
 
     def log_params(self, params: Mapping[str, Any]) -> None:
@@ -344,9 +362,8 @@ def mlflow_job_run(
 ) -> Iterator[MlflowTracker]:
     """One MLflow run for one job: FINISHED on success, FAILED with the traceback as an
     artifact on an exception, KILLED on SIGINT/SIGTERM. The exception is re-raised."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     all_tags = {**tags, **owner_tags()}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
@@ -379,18 +396,16 @@ def mlflow_job_run(
 
 def create_parent_run(uri: str, experiment_id: str, name: str, tags: Mapping[str, str]) -> str:
     """Create the multirun's parent run (left RUNNING until the sweep ends)."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     return _retry(client.create_run, experiment_id, run_name=name, tags={**tags, **owner_tags()}).info.run_id
 
 
 def finish_parent_run(uri: str, run_id: str, status: str | None = None) -> str:
     """End the parent run with ``status``; by default FAILED if any child failed or was
     killed, else FINISHED."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     if status is None:
         bad = [c for c in children_of(uri, run_id) if c.info.status in ("FAILED", "KILLED")]
         status = "FAILED" if bad else "FINISHED"
@@ -406,9 +421,8 @@ def read_parent_run_id(sweep_dir: str | os.PathLike[str]) -> str | None:
 def finished_runs(uri: str, experiment: str, hint: str) -> list:
     """Every FINISHED run of an experiment (the reports read these); SystemExit with ``hint``
     when the experiment does not exist."""
-    import mlflow
 
-    client = mlflow.MlflowClient(uri)
+    client = open_client(uri)
     exp = _retry(client.get_experiment_by_name, experiment)
     if exp is None:
         raise SystemExit(f"no MLflow experiment {experiment!r} in {uri}: {hint}")

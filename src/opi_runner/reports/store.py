@@ -25,9 +25,11 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> lis
 
     :raises SystemExit: the experiment does not exist (nothing was run into it).
     """
-    import mlflow
+    from opi_runner.pipeline.tracking import open_client
 
-    client = mlflow.MlflowClient(uri)
+    if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
+        raise SystemExit(f"error: no MLflow store at {uri}; run its `make reproduce-*` first")
+    client = open_client(uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         raise SystemExit(f"error: no MLflow experiment {experiment!r} in {uri}; run its `make reproduce-*` first")
