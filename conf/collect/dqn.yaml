@@ -29,3 +29,6 @@ dqn:
   # instead of a uniform pixel (0: the paper's uniform exploration; the transfer DQNs always
   # explore uniformly).
   explore_succeed_prob: 0.0
+  # Collection only: greedy episodes after training that measure the DQN's success rate
+  # (collect/greedy_success_rate; share_weights transfer starts from this DQN). 0: none.
+  eval_episodes: 100

@@ -19,6 +19,7 @@ collect:
     # Uniform pixels almost never stack 3 pucks in a smoke budget (500 steps), and OPI needs a
     # rewarded transition.
     explore_succeed_prob: 1.0
+    eval_episodes: 5
     # The slim network of scale=small.
     conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
 transfer:

@@ -19,6 +19,7 @@ from opi_runner.dqn import (
     FCNQNetwork,
     FCNQValues,
     collect_with_dqn,
+    greedy_success_rate,
     conv_layers_with_output_stride,
     make_dqn,
     pucks_hit,
@@ -378,3 +379,30 @@ def test_collect_with_dqn_is_seeded():
 def test_collect_with_dqn_rejects_bad_last_n():
     with pytest.raises(ValueError, match="last_n"):
         collect_with_dqn(SMALL_ID, SMALL, DQNConfig(total_steps=10), seed=0, last_n=0)
+
+
+class _FixedAction:
+    """A stand-in model for ``evaluate_policy``: always the same action."""
+
+    def __init__(self, action: int) -> None:
+        self.action = action
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        return np.full(len(observation), self.action), state
+
+
+def test_greedy_success_rate_counts_goal_episodes_only():
+    # One row "SG": moving right (2) reaches the goal at once; moving left (0) never does and
+    # the episode is truncated after 100 steps (a truncation is not a success).
+    kwargs = {"desc": ["SG"], "is_slippery": False}
+    assert greedy_success_rate(_FixedAction(2), "FrozenLake-v1", kwargs, episodes=4, seed=0) == 1.0
+    assert greedy_success_rate(_FixedAction(0), "FrozenLake-v1", kwargs, episodes=2, seed=0) == 0.0
+    assert np.isnan(greedy_success_rate(_FixedAction(2), "FrozenLake-v1", kwargs, episodes=0, seed=0))
+
+
+def test_collect_with_dqn_reports_the_greedy_success_rate():
+    config = DQNConfig(total_steps=80, learning_starts=70, eval_episodes=3)
+    _, _, metrics = collect_with_dqn(SMALL_ID, SMALL, config, seed=0, last_n=10, device="cpu")
+    assert metrics["greedy_success_rate"] in (0.0, 1 / 3, 2 / 3, 1.0)
+    _, _, skipped = collect_with_dqn(SMALL_ID, SMALL, replace(config, eval_episodes=0), seed=0, last_n=10, device="cpu")
+    assert np.isnan(skipped["greedy_success_rate"])

@@ -17,6 +17,7 @@ from opi_runner.lazy import lazy_getattr
 # name -> module holding it, imported on first access (PEP 562).
 _LAZY: dict[str, str] = {
     "collect_with_dqn": "opi_runner.dqn.collect",
+    "greedy_success_rate": "opi_runner.dqn.collect",
     "make_dqn": "opi_runner.dqn.collect",
     "FCNDQNPolicy": "opi_runner.dqn.policy",
     "FCNQNetwork": "opi_runner.dqn.policy",

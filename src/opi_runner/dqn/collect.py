@@ -23,6 +23,7 @@ import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
 
 from opi_runner.dqn.config import DQNConfig
 from opi_runner.dqn.policy import FCNDQNPolicy
@@ -31,6 +32,8 @@ from opi_runner.experience import TransitionStore
 
 # Loss and epsilon series are thinned to about this many points (MLflow logs each one).
 _SERIES_POINTS = 1000
+# The evaluation env's seed is the run's seed plus this: never an env seed training used.
+_EVAL_SEED_OFFSET = 1_000_003
 
 
 def _policy_kwargs(config: DQNConfig) -> dict[str, Any]:
@@ -308,8 +311,9 @@ def collect_with_dqn(
         goal), one entry per episode; ``loss_step`` with ``loss``, the mean Huber loss of
         blocks of updates; ``epsilon_step`` with ``epsilon``, the schedule's value. The loss
         and epsilon series have about 1 000 points at most (every update and every step for
-        runs up to 1 000 steps). Also the scalars ``num_timesteps``, ``wall_seconds`` and
-        ``steps_per_second``.
+        runs up to 1 000 steps). Also the scalars ``num_timesteps``, ``wall_seconds``,
+        ``steps_per_second`` and ``greedy_success_rate`` (:func:`greedy_success_rate` over
+        ``config.eval_episodes``).
     :raises ValueError: ``last_n < 1``, or spaces the policy cannot handle.
     """
     if int(last_n) != last_n or last_n < 1:
@@ -333,6 +337,7 @@ def collect_with_dqn(
     )
     wall = time.perf_counter() - start
 
+    success_rate = greedy_success_rate(model, env_id, env_kwargs, config.eval_episodes, seed=seed + _EVAL_SEED_OFFSET)
     store = recorder.store()
     spec = vec_env.envs[0].unwrapped.spec  # type: ignore[attr-defined]
     store.env_id = env_id
@@ -355,5 +360,25 @@ def collect_with_dqn(
         "num_timesteps": int(model.num_timesteps),
         "wall_seconds": wall,
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
+        "greedy_success_rate": success_rate,
     }
     return store, model, metrics
+
+
+def greedy_success_rate(model: DQN, env_id: str, env_kwargs: dict[str, Any], episodes: int, seed: int) -> float:
+    """Fraction of ``episodes`` greedy episodes (SB3's ``evaluate_policy``, deterministic
+    actions, ties broken at random) that reach the goal in a fresh env; NaN for 0 episodes."""
+    if episodes == 0:
+        return float("nan")
+    env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    successes: list[bool] = []
+
+    def record(local: dict[str, Any], _: dict[str, Any]) -> None:
+        if local["done"]:
+            info = local["info"]
+            terminated = not info.get("TimeLimit.truncated", False)
+            successes.append(episode_success(info, terminated, float(local["reward"])))
+
+    evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True, callback=record, warn=False)
+    env.close()
+    return float(np.mean(successes))

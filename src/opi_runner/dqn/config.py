@@ -50,6 +50,10 @@ class DQNConfig:
         (warm-up or epsilon) is a random state-changing action of the env instead of a uniform
         pixel (:class:`GuidedExplorationDQN`). 0 is the paper's uniform exploration; a small
         budget on 3-puck tasks, where uniform pixels rarely build a stack, needs more.
+    :param eval_episodes: collection only: greedy episodes (no exploration, fresh env seeded
+        apart from training) played after training to measure how well the DQN learned its
+        task (``greedy_success_rate``; a ``share_weights`` transfer starts from this DQN);
+        0 skips the evaluation.
     :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
         vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
         per transition, and one epsilon draw decides for all envs of a step; the target
@@ -75,6 +79,7 @@ class DQNConfig:
     # A list of [filters, kernel, stride] (YAML's form); a tuple of triples once validated.
     conv_layers: Optional[List[List[int]]] = None
     explore_succeed_prob: float = 0.0
+    eval_episodes: int = 0
     n_envs: int = 1
 
     def __post_init__(self) -> None:
@@ -91,8 +96,10 @@ class DQNConfig:
         for name, value in positive.items():
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if int(self.learning_starts) != self.learning_starts or self.learning_starts < 0:
-            raise ValueError(f"learning_starts must be an integer >= 0, got {self.learning_starts!r}")
+        for name in ("learning_starts", "eval_episodes"):
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma!r}")
         if not self.learning_rate > 0.0:

@@ -62,6 +62,7 @@ def _collect_dqn(cfg: RunConfig, out: Path) -> tuple[Any, dict[str, list[float]]
         progress=show_progress(),
     )
     model.save(out / "dqn.zip")  # share_weights transfer starts from it
+    (out / "evaluation.json").write_text(json.dumps({"greedy_success_rate": info["greedy_success_rate"]}))
     series = {k: list(map(float, v)) for k, v in info.items() if isinstance(v, (list, tuple, np.ndarray))}
     return store, series
 
@@ -98,6 +99,10 @@ def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> St
         "collect/terminal_transitions": float(np.sum(store.terminated)),
         "collect/episodes": float(len(collect_series(result).get("step", []))),
     }
+    # The DQN's own success rate without exploration (DQN collection only; NaN: not evaluated).
+    for name, value in result.read_json("evaluation.json", {}).items():
+        if value == value:
+            result.metrics[f"collect/{name}"] = float(value)
     return result
 
 
