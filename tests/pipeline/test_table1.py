@@ -149,3 +149,135 @@ def test_table1_smoke_multirun_then_report(runner, tmp_path) -> None:
     assert len({k.data.tags["opi.cache.partition"] for k in kids}) == 1  # one source, shared
     options = [k for k in kids if k.data.params["transfer.method"] == "options"]
     assert all(k.data.metrics["transfer/option_episode_share"] > 0 for k in options)
+
+
+def test_window_rate_is_a_step_function_of_env_steps_that_holds_its_last_value() -> None:
+    ends, hits = np.array([10, 20, 30, 40]), np.array([0.0, 1.0, 1.0, 1.0])
+    grid = np.array([0, 9, 10, 19, 20, 30, 39, 40, 1000])
+    rate = table1.window_rate(ends, hits, 2, grid)
+    assert np.isnan(rate[:2]).all()  # no episode has ended yet
+    # the last 2 episodes ended by each step; held after the last episode (step 40)
+    np.testing.assert_allclose(rate[2:], [0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 1.0])
+    # A window longer than the episodes so far: the rate of all of them.
+    np.testing.assert_allclose(table1.window_rate(ends, hits, 50, np.array([10, 20, 30, 40])), [0, 1 / 2, 2 / 3, 3 / 4])
+
+
+def _transfer_run(pair, method, seed, hits, steps, stopped=False, window=2, source="pucks_stack2", collect=None):
+    """A finished transfer run whose episodes end every 10 steps with the given successes."""
+    params = {
+        "transfer.name": pair,
+        "transfer.method": method,
+        "seed": seed,
+        "transfer.window": window,
+        "transfer.rate": 0.8,
+        "transfer.stop_at_target": stopped,
+        "env.name": source,
+    }
+    metrics = {"transfer/num_timesteps": steps, "transfer/steps_to_80pct": 10 * len(hits) if stopped else math.nan}
+    params.update((collect or {}).get("params", {}))
+    metrics.update((collect or {}).get("metrics", {}))
+    history = {"transfer/success": [(10 * (i + 1), h) for i, h in enumerate(hits)]} if hits else {}
+    return {"params": params, "metrics": metrics, "history": history}
+
+
+def test_mean_curve_holds_stopped_trials_to_the_grid_end(tmp_path) -> None:
+    runs = [
+        # stops at step 40 with the last 2 episodes won, then holds 1.0
+        _transfer_run("stack2_to_stack3", "options", 0, [0, 0, 1, 1], 40, stopped=True),
+        # runs its whole budget (400 steps), winning every other episode
+        _transfer_run("stack2_to_stack3", "options", 1, [0, 1] * 20, 400),
+        _transfer_run("stack2_to_stack3", "baseline", 0, [0] * 40, 400),
+        _transfer_run("stack2_to_stack3", "baseline", 1, [], 400),  # no episode ended: no history
+        _transfer_run("stairs3_to_stack3", "baseline", 0, [1], 15),
+    ]
+    uri = make_store(tmp_path, "table1-smoke", runs)
+    trials = table1.curve_trials(table1.finished_runs(uri, "table1-smoke", table1.HISTORY))
+    assert sorted((t.pair, t.method, t.seed, len(t.ends), t.stopped) for t in trials) == [
+        ("stack2_to_stack3", "baseline", "0", 40, False),
+        ("stack2_to_stack3", "baseline", "1", 0, False),
+        ("stack2_to_stack3", "options", "0", 4, True),
+        ("stack2_to_stack3", "options", "1", 40, False),
+        ("stairs3_to_stack3", "baseline", "0", 1, False),
+    ]
+    curves = table1.pair_curves(trials)
+    assert list(curves) == ["stack2_to_stack3", "stairs3_to_stack3"]  # the paper's order
+    pc = curves["stack2_to_stack3"]
+    assert (pc.window, pc.rate) == (2, 0.8)
+    # One grid for the pair: 0 to the longest trial's end, GRID_POINTS steps.
+    assert pc.grid[0] == 0 and pc.grid[-1] == 400 and len(pc.grid) == table1.GRID_POINTS
+    options = pc.curves["options"]
+    assert (options.trials, options.stopped) == (2, 1)
+    at = {int(s): i for i, s in enumerate(pc.grid)}
+    # Step 40: trial 0 has 1.0 (its last value, then held), trial 1 0.5 (episodes 3 and 4).
+    for step in (40, 200, 400):
+        assert options.mean[at[step]] == pytest.approx(0.75) and options.std[at[step]] == pytest.approx(0.25)
+    assert options.mean[at[20]] == pytest.approx(0.25)  # (0 + 0.5) / 2
+    assert np.isnan(options.mean[at[0]])  # no episode has ended in either trial
+    baseline = pc.curves["baseline"]
+    assert (
+        baseline.trials == 2 and baseline.mean[at[400]] == 0.0 and baseline.std[at[400]] == 0.0
+    )  # one trial has no value
+    assert list(pc.curves) == ["options", "baseline"]  # share_weights did not run
+    assert curves["stairs3_to_stack3"].grid[-1] == 15
+
+    from matplotlib.figure import Figure
+
+    axis = Figure().subplots()
+    table1._draw_pair(axis, "stack2_to_stack3", pc)
+    lines = {line.get_label().split(" (")[0]: line for line in axis.lines}
+    np.testing.assert_array_equal(lines["Options"].get_xdata(), pc.grid)
+    np.testing.assert_array_equal(lines["Options"].get_ydata(), options.mean)
+    assert lines["Options"].get_label() == "Options (n=2, 1 stopped)"
+    assert list(lines["80% target"].get_ydata()) == [0.8, 0.8] and lines["80% target"].get_linestyle() == "--"
+
+
+def test_curves_refuse_a_pair_with_mixed_windows(tmp_path) -> None:
+    uri = make_store(
+        tmp_path,
+        "table1-smoke",
+        [
+            _transfer_run("stack2_to_stack3", "options", 0, [1], 10),
+            _transfer_run("stack2_to_stack3", "baseline", 0, [1], 10, window=50),
+        ],
+    )
+    trials = table1.curve_trials(table1.finished_runs(uri, "table1-smoke", table1.HISTORY))
+    with pytest.raises(SystemExit, match="stack2_to_stack3 differ in transfer.window"):
+        table1.pair_curves(trials)
+
+
+def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
+    def collected(greedy, rewarded, steps=500):
+        metrics = {"collect/rewarded_transitions": rewarded}
+        if greedy is not None:
+            metrics["collect/greedy_success_rate"] = greedy
+        return {"params": {"collect.steps": steps}, "metrics": metrics}
+
+    runs = [
+        # pucks_stack2 seed 0: two pairs and two methods share one collection: it counts once
+        _transfer_run("stack2_to_stack3", "options", 0, [1, 1], 20, True, collect=collected(0.8, 30)),
+        _transfer_run("stack2_to_stack3", "baseline", 0, [0, 1], 20, collect=collected(0.8, 30)),
+        _transfer_run("stack2_to_stairs3", "options", 0, [0, 1], 20, collect=collected(0.8, 30)),
+        _transfer_run("stack2_to_stack3", "options", 1, [1, 1], 20, True, collect=collected(0.4, 10)),
+        _transfer_run("stack2_to_stack3", "options", 2, [1, 1], 20, True, collect=collected(None, 20)),
+        # an older run: no greedy rate, no collection params or metrics
+        _transfer_run("stack3_to_stairs3", "baseline", 0, [0], 10, source="pucks_stack3"),
+    ]
+    uri = make_store(tmp_path, "table1-smoke", runs)
+    out = tmp_path / "out"
+    assert table1.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(out)]) == 0
+    sources = list(csv.reader(open(out / "table1_sources.csv")))
+    assert sources == [
+        table1.SOURCE_HEADER,
+        ["pucks_stack2", "3", "0.60 +- 0.28 (2/3)", "500", "20"],
+        ["pucks_stack3", "1", "n/a", "n/a", "n/a"],
+    ]
+    md = (out / "table1.md").read_text()
+    assert "| pucks_stack2 | 3 | 0.60 +- 0.28 (2/3) | 500 | 20 |" in md
+    assert "| 2 stack -> 3 stack | 3 | **20 +- 0** | - (0/1) | not run |" in md  # Table 1 as before
+    pictures = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png"))
+    assert pictures == [
+        "table1_curves.png",
+        "table1_curves/stack2_to_stack3.png",
+        "table1_curves/stack2_to_stairs3.png",
+        "table1_curves/stack3_to_stairs3.png",
+    ]

@@ -6,7 +6,9 @@
 Reads the MLflow experiment ``table1-<scale>`` and writes ``table1.md``, ``table1.csv`` and
 ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
 "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, and
-the paper's numbers beside ours.
+the paper's numbers beside ours. Beside the table: ``table1_sources.csv`` (also in ``table1.md``),
+the source tasks' DQNs (:func:`source_rows`), and the learning curves of every pair,
+``table1_curves/<pair>.png`` and the overview ``table1_curves.png`` (:func:`pair_curves`).
 """
 
 from __future__ import annotations
@@ -15,13 +17,14 @@ import csv
 import math
 import sys
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from opi_runner.reports.store import Run, finished_runs, report_parser
+from opi_runner.transfer.config import TransferConfig
 
 METHODS = ("options", "baseline", "share_weights")
 METHOD_TITLES = {"options": "Options", "baseline": "Baseline", "share_weights": "Share weights"}
@@ -40,6 +43,16 @@ PAPER: dict[str, tuple[str, tuple[tuple[float, float] | None, ...]]] = {
     "component3_to_stairs3": ("component 3 -> stairs 3", ((3310, 627), (4061, 1382), (2918, 328))),
 }
 P_THRESHOLD = 0.1
+# The per-episode success series of every transfer run (1.0/0.0 at the env step the episode ended).
+HISTORY = ("transfer/success",)
+METHOD_COLOURS = {"options": "tab:blue", "baseline": "tab:orange", "share_weights": "tab:green"}
+GRID_POINTS = 201
+
+
+def mean_std(values: Sequence[float], digits: int = 0) -> str:
+    """The text "mean +- std" of ``values`` (sample std, 0 for a single value)."""
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():.{digits}f} +- {v.std(ddof=1) if len(v) > 1 else 0.0:.{digits}f}"
 
 
 @dataclass
@@ -59,7 +72,7 @@ class Cell:
         r, n = self.reached, len(self.steps)
         if not n:
             return "not run"
-        text = f"{r.mean():.0f} +- {r.std(ddof=1) if len(r) > 1 else 0.0:.0f}" if len(r) else "-"
+        text = mean_std(r) if len(r) else "-"
         return text if len(r) == n else f"{text} ({len(r)}/{n})"
 
 
@@ -104,12 +117,249 @@ def transfer_trials(runs: Iterable[Run]) -> list[dict]:
     ]
 
 
+@dataclass(frozen=True)
+class Trial:
+    """One transfer run's episodes, for the learning curves.
+
+    :ivar ends: ``(E,)`` env step at which each episode ended, ascending.
+    :ivar successes: ``(E,)`` 1.0 where the episode ended at the goal, else 0.0.
+    :ivar window: episodes per window of the success rate (``transfer.window``).
+    :ivar rate: the success rate Table 1 waits for (``transfer.rate``).
+    :ivar steps: env steps the trial ran (``transfer/num_timesteps``).
+    :ivar stopped: it ended at the target (``transfer.stop_at_target``), before its budget.
+    """
+
+    pair: str
+    method: str
+    seed: str
+    ends: np.ndarray
+    successes: np.ndarray
+    window: int
+    rate: float
+    steps: int
+    stopped: bool
+
+
+def curve_trials(runs: Iterable[Run]) -> list[Trial]:
+    """The finished transfer runs of Table 1's pairs with their ``transfer/success`` history
+    (a run without episodes has none: an empty trial). Window and rate are the runs' own
+    params (the :class:`~opi_runner.transfer.config.TransferConfig` defaults for runs that
+    predate them)."""
+    trials = []
+    for r in runs:
+        pair, method = r.params.get("transfer.name"), r.params.get("transfer.method")
+        if "transfer/num_timesteps" not in r.metrics or pair not in PAPER or method not in METHODS:
+            continue
+        points = r.history.get("transfer/success", [])
+        reached = math.isfinite(r.metrics.get("transfer/steps_to_80pct", math.nan))
+        trials.append(
+            Trial(
+                pair=pair,
+                method=method,
+                seed=r.params.get("seed", "?"),
+                ends=np.array([s for s, _ in points], dtype=np.int64),
+                successes=np.array([v for _, v in points], dtype=float),
+                window=int(r.params.get("transfer.window", TransferConfig.window)),
+                rate=float(r.params.get("transfer.rate", TransferConfig.rate)),
+                steps=int(r.metrics["transfer/num_timesteps"]),
+                stopped=reached and r.params.get("transfer.stop_at_target") == "True",
+            )
+        )
+    return trials
+
+
+def window_rate(ends: np.ndarray, successes: np.ndarray, window: int, grid: np.ndarray) -> np.ndarray:
+    """Success rate over the last ``window`` episodes that had ended by each env step of ``grid``.
+
+    A step function of env steps: it changes where an episode ends. Before ``window`` episodes
+    have ended it is the rate of the episodes so far (so it can pass 80% before Table 1's
+    metric, which needs a full window, counts it); NaN before the first episode ended. After
+    the trial's last episode it holds its last value: a trial that stopped at the target stays
+    at the rate it stopped at, instead of leaving the mean to the trials still running.
+    """
+    done = np.searchsorted(ends, grid, side="right")  # episodes ended by each grid step
+    total = np.concatenate([[0.0], np.cumsum(successes, dtype=float)])
+    first = np.maximum(done - window, 0)
+    count = done - first
+    rate = np.full(len(grid), np.nan)
+    rate[count > 0] = (total[done] - total[first])[count > 0] / count[count > 0]
+    return rate
+
+
+def step_grid(trials: Sequence[Trial], points: int = GRID_POINTS) -> np.ndarray:
+    """One pair's common grid: ``points`` env steps from 0 to the longest trial's end."""
+    end = max((max(t.steps, int(t.ends[-1]) if len(t.ends) else 0) for t in trials), default=0)
+    return np.unique(np.linspace(0, end, points).round().astype(np.int64))
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One (pair, method): mean and std (ddof 0) over trials of :func:`window_rate` on the
+    pair's grid, over the trials with a value there (NaN where none has)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    trials: int
+    stopped: int
+
+
+@dataclass(frozen=True)
+class PairCurves:
+    """The curves of one pair, on its common grid, with its metric's window and rate."""
+
+    grid: np.ndarray
+    window: int
+    rate: float
+    curves: dict[str, Curve]
+
+
+def mean_curve(trials: Sequence[Trial], grid: np.ndarray) -> Curve:
+    """Mean and std over ``trials`` (at least one) of their window success rate on ``grid``."""
+    rates = np.array([window_rate(t.ends, t.successes, t.window, grid) for t in trials])
+    has = np.isfinite(rates)
+    n = has.sum(axis=0)
+    values = np.where(has, rates, 0.0)
+    mean = np.divide(values.sum(axis=0), n, out=np.full(len(grid), np.nan), where=n > 0)
+    spread = np.where(has, (rates - mean) ** 2, 0.0).sum(axis=0)
+    std = np.sqrt(np.divide(spread, n, out=np.full(len(grid), np.nan), where=n > 0))
+    return Curve(mean, std, len(trials), sum(t.stopped for t in trials))
+
+
+def pair_curves(trials: Iterable[Trial]) -> dict[str, PairCurves]:
+    """The learning curves of every pair that ran, one per method, on a grid shared by them.
+
+    :raises SystemExit: a pair's trials use different windows or rates (mixed protocols).
+    """
+    by_pair: dict[str, list[Trial]] = defaultdict(list)
+    for t in trials:
+        by_pair[t.pair].append(t)
+    result = {}
+    for pair in (p for p in PAPER if p in by_pair):
+        group = by_pair[pair]
+        settings = {(t.window, t.rate) for t in group}
+        if len(settings) != 1:
+            raise SystemExit(
+                f"error: the runs of {pair} differ in transfer.window/transfer.rate {sorted(settings)}; "
+                "use one experiment per protocol"
+            )
+        grid = step_grid(group)
+        methods = [m for m in METHODS if any(t.method == m for t in group)]
+        curves = {m: mean_curve([t for t in group if t.method == m], grid) for m in methods}
+        window, rate = settings.pop()
+        result[pair] = PairCurves(grid, window, rate, curves)
+    return result
+
+
+def _draw_pair(axis, pair: str, curves: PairCurves | None, legend: dict | None = None) -> None:
+    """One pair's panel: a mean curve with a +-1 std band per method (options on top), the
+    target rate dashed; ``legend``: the legend's keywords (default: upper left, inside)."""
+    axis.set_title(PAPER[pair][0], fontsize=9)
+    axis.set(ylim=(-0.03, 1.03))
+    axis.grid(alpha=0.3)
+    if curves is None:
+        axis.text(0.5, 0.5, "not run", ha="center", va="center", transform=axis.transAxes)
+        return
+    for order, (method, curve) in enumerate(curves.curves.items()):
+        colour = METHOD_COLOURS[method]
+        note = f", {curve.stopped} stopped" if curve.stopped else ""
+        label = f"{METHOD_TITLES[method]} (n={curve.trials}{note})"
+        axis.plot(curves.grid, curve.mean, color=colour, lw=1.5, label=label, zorder=3 - order)
+        low, high = np.clip(curve.mean - curve.std, 0, 1), np.clip(curve.mean + curve.std, 0, 1)
+        axis.fill_between(curves.grid, low, high, color=colour, alpha=0.2, lw=0)
+    axis.axhline(curves.rate, color="k", ls="--", lw=1, label=f"{curves.rate:.0%} target")
+    axis.set_xlim(0, max(int(curves.grid[-1]), 1))
+    axis.legend(**(legend or {"fontsize": 7, "loc": "upper left"}))
+
+
+def _curves_note(curves: dict[str, PairCurves]) -> str:
+    windows = sorted({c.window for c in curves.values()})
+    return (
+        f"success rate over the last {'/'.join(map(str, windows))} episodes (all so far before that many ended); "
+        "mean and +-1 std over trials; a trial that stopped at the target holds its last value to the end"
+    )
+
+
+def write_curves(curves: dict[str, PairCurves], out: Path, scale: str) -> list[Path]:
+    """``table1_curves/<pair>.png`` for every pair that ran and the 2x5 overview
+    ``table1_curves.png`` (every pair; "not run" panels for the rest); returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    note = _curves_note(curves)
+    paths = []
+    (out / "table1_curves").mkdir(parents=True, exist_ok=True)
+    for pair, pc in curves.items():
+        fig, axis = plt.subplots(figsize=(7, 4.5))
+        _draw_pair(axis, pair, pc, {"fontsize": 8, "loc": "upper left", "bbox_to_anchor": (1.01, 1)})
+        axis.set(xlabel="env steps on the target task", ylabel="success rate")
+        fig.suptitle(f"Table 1 ({scale}): {note}", fontsize=7, wrap=True)
+        fig.tight_layout()
+        paths.append(out / "table1_curves" / f"{pair}.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    fig, axes = plt.subplots(2, 5, figsize=(22, 8), sharey=True)
+    for axis, pair in zip(axes.flat, PAPER):
+        _draw_pair(axis, pair, curves.get(pair))
+    for axis in axes[1]:
+        axis.set_xlabel("env steps on the target task")
+    for axis in axes[:, 0]:
+        axis.set_ylabel("success rate")
+    fig.suptitle(f"Table 1 learning curves ({scale}): {note}", fontsize=10)
+    fig.tight_layout()
+    paths.append(out / "table1_curves.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+SOURCE_HEADER = ["source", "seeds", "greedy success rate", "collection steps", "rewarded transitions"]
+
+
+def source_rows(runs: Iterable[Run]) -> list[list[str]]:
+    """One row per source task (``env.name``) of the finished transfer runs: its seeds, the
+    source DQN's greedy success rate on its own task after collection
+    (``collect/greedy_success_rate``: mean +- std over the seeds, "(k/n)" when only k of the n
+    seeds logged it), the mean of ``collect.steps`` and of ``collect/rewarded_transitions``;
+    "n/a" where no run logged it. Every (source, seed) counts once (its pairs and methods share
+    one cached collection); of runs that disagree the latest counts."""
+    by_source: dict[str, dict[str, Run]] = defaultdict(dict)
+    for r in runs:
+        if "transfer/num_timesteps" in r.metrics and "env.name" in r.params:
+            by_source[r.params["env.name"]][r.params.get("seed", "?")] = r
+    rows = []
+    for source in sorted(by_source):
+        seeds = list(by_source[source].values())
+        greedy = [r.metrics["collect/greedy_success_rate"] for r in seeds if "collect/greedy_success_rate" in r.metrics]
+        greedy_text = "n/a" if not greedy else mean_std(greedy, 2)
+        if greedy and len(greedy) < len(seeds):
+            greedy_text += f" ({len(greedy)}/{len(seeds)})"
+        steps = [float(r.params["collect.steps"]) for r in seeds if "collect.steps" in r.params]
+        rewarded = [
+            r.metrics["collect/rewarded_transitions"] for r in seeds if "collect/rewarded_transitions" in r.metrics
+        ]
+        rows.append(
+            [
+                source,
+                str(len(seeds)),
+                greedy_text,
+                f"{np.mean(steps):.0f}" if steps else "n/a",
+                f"{np.mean(rewarded):.0f}" if rewarded else "n/a",
+            ]
+        )
+    return rows
+
+
 def _paper_text(value: tuple[float, float] | None) -> str:
     return "-" if value is None else f"{value[0]:.0f} +- {value[1]:.0f}"
 
 
-def write_tables(cells: dict[str, dict[str, Cell]], out: Path, scale: str) -> list[list[str]]:
-    """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows."""
+def write_tables(
+    cells: dict[str, dict[str, Cell]], out: Path, scale: str, sources: list[list[str]] | None = None
+) -> list[list[str]]:
+    """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows; with
+    ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md."""
     out.mkdir(parents=True, exist_ok=True)
     header = (
         ["pair", "trials"]
@@ -140,8 +390,14 @@ def write_tables(cells: dict[str, dict[str, Cell]], out: Path, scale: str) -> li
         f"Table 1 (scale={scale}): time steps until the goal was reached in >= 80% of a 50-episode window; "
         "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
         "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
-        "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(md) + "\n"
+        + _md_table(header, md)
+        + ("" if sources is None else _sources_md(sources))
     )
+    if sources is not None:
+        with open(out / "table1_sources.csv", "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(SOURCE_HEADER)
+            writer.writerows(sources)
     (out / "table1.tex").write_text(
         "\\begin{tabular}{l|c|ccc|ccc}\n\\hline\n"
         "Task & trials & Options & Baseline & Share weights & Options (paper) & Baseline (paper) & Share weights (paper) \\\\\n"
@@ -150,13 +406,30 @@ def write_tables(cells: dict[str, dict[str, Cell]], out: Path, scale: str) -> li
     return rows
 
 
+def _md_table(header: Sequence[str], lines: Sequence[str]) -> str:
+    return "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(lines) + "\n"
+
+
+def _sources_md(sources: list[list[str]]) -> str:
+    return (
+        "\nSource tasks: the source DQN's greedy success rate on its own task after collection "
+        "(mean +- std over seeds), collection steps and rewarded transitions in its dataset (means).\n\n"
+        + _md_table(SOURCE_HEADER, ["| " + " | ".join(row) + " |" for row in sources])
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"table1-{args.scale}"
-    cells = collect_cells(transfer_trials(finished_runs(args.tracking_uri, experiment)))
-    rows = write_tables(cells, args.out, args.scale)
+    runs = finished_runs(args.tracking_uri, experiment, HISTORY)
+    curves = pair_curves(curve_trials(runs))
+    rows = write_tables(collect_cells(transfer_trials(runs)), args.out, args.scale, source_rows(runs))
+    pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
-    print(f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows)")
+    print(
+        f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_sources.csv, "
+        f"table1_curves.png and {len(pictures) - 1} pair figures in table1_curves/"
+    )
     return 0
 
 
