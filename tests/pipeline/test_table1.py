@@ -137,6 +137,10 @@ def test_table1_smoke_multirun_then_report(runner, tmp_path) -> None:
     for pair, (title, _) in table1.PAPER.items():
         ran = not any(v == "not run" for k, v in rows[title].items() if k.endswith("(ours)"))
         assert ran == (pair in pairs) and rows[title]["trials"] == ("1" if pair in pairs else "0")
+    sources = {r["source"]: r for r in csv.DictReader(open(out / "table1_sources.csv"))}
+    assert list(sources) == ["pucks_stack2"] and sources["pucks_stack2"]["seeds"] == "1"
+    assert sources["pucks_stack2"]["greedy success rate"] != "n/a"  # the source collection logs it
+    assert sorted(p.name for p in (out / "table1_curves").iterdir()) == sorted(f"{p}.png" for p in pairs)
     kids = [k for k in runner.runs("table1-smoke") if "mlflow.parentRunId" in k.data.tags]
     assert all(k.info.status == "FINISHED" for k in kids)
     cells = sorted((k.data.params["transfer.name"], k.data.params["transfer.method"]) for k in kids)
