@@ -273,6 +273,8 @@ def _draw_pair(axis, pair: str, curves: PairCurves | None, legend: dict | None =
 
 def _curves_note(curves: dict[str, PairCurves]) -> str:
     windows = sorted({c.window for c in curves.values()})
+    if not windows:
+        return "no transfer runs"
     return (
         f"success rate over the last {'/'.join(map(str, windows))} episodes (all so far before that many ended); "
         "mean and +-1 std over trials; a trial that stopped at the target holds its last value to the end"
