@@ -15,6 +15,9 @@ TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
 OUT ?= results
 # What every reproduce-* multirun gets: the experiment <report>-<scale> in that store.
 MULTIRUN = $(PY) run.py -m tracking.uri=$(TRACKING_URI)
+# Long multiruns run from a frozen snapshot of HEAD (scripts/frozen.sh): edits made meanwhile
+# cannot reach their jobs; the store stays this checkout's.
+FROZEN_MULTIRUN = scripts/frozen.sh $(CURDIR)/$(PY) run.py -m tracking.uri=$(TRACKING_URI)
 REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) --out $(OUT) --tracking-uri $(TRACKING_URI)
 
 .PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
@@ -87,7 +90,7 @@ ui: install
 # (resume) and reuses cached stages. A failing multirun still writes the report, then fails.
 # Table 1: 10 pairs x 3 methods x trials (10 at paper scale); a GPU job beyond smoke.
 reproduce-table1: install
-	$(MULTIRUN) +sweep=table1_$(SCALE) tracking.experiment=table1-$(SCALE) $(OVERRIDES); \
+	$(FROZEN_MULTIRUN) +sweep=table1_$(SCALE) tracking.experiment=table1-$(SCALE) $(OVERRIDES); \
 	status=$$?; $(call REPORT,table1) && exit $$status
 
 report-table1: install
@@ -97,7 +100,7 @@ report-table1: install
 # 3 tasks, DQN experience).
 reproduce-fig5: install
 	status=0; for t in $(basename $(notdir $(wildcard multirun_templates/sweep/fig5_$(SCALE)*.yaml))); do \
-	  $(MULTIRUN) +sweep=$$t tracking.experiment=fig5-$(SCALE) $(OVERRIDES) || status=1; done; \
+	  $(FROZEN_MULTIRUN) +sweep=$$t tracking.experiment=fig5-$(SCALE) $(OVERRIDES) || status=1; done; \
 	$(call REPORT,fig5) && exit $$status
 
 report-fig5: install

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Run a command in a frozen snapshot of HEAD: a git worktree under .cache/snapshots/<commit>
+# with this checkout's .venv, so that edits to conf/ or src/ made while a long sweep runs
+# never reach its jobs (each job reads both when it starts). The same commit reuses its
+# snapshot, and with it the snapshot's stage cache: a rerun resumes. Uncommitted changes are
+# not in the snapshot: we say so and go on with HEAD.
+#   scripts/frozen.sh .venv/bin/python run.py -m +sweep=table1_small
+set -euo pipefail
+root=$(git rev-parse --show-toplevel)
+commit=$(git -C "$root" rev-parse --short=12 HEAD)
+snapshot="$root/.cache/snapshots/$commit"
+if [ -n "$(git -C "$root" status --porcelain --untracked-files=no)" ]; then
+  echo "warning: uncommitted changes are not in the snapshot; it runs commit $commit" >&2
+fi
+if [ ! -e "$snapshot/.git" ]; then
+  git -C "$root" worktree prune
+  git -C "$root" worktree add --quiet --detach "$snapshot" "$commit"
+fi
+ln -sfn "$root/.venv" "$snapshot/.venv"
+echo "frozen snapshot of $commit: $snapshot" >&2
+cd "$snapshot"
+# The snapshot's own package first (the venv's editable install points at the checkout).
+export PYTHONPATH="$snapshot/src${PYTHONPATH:+:$PYTHONPATH}"
+exec "$@"

@@ -1,0 +1,36 @@
+"""scripts/frozen.sh: long multiruns run from a snapshot of HEAD that later edits cannot reach."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+FROZEN = Path(__file__).resolve().parents[2] / "scripts" / "frozen.sh"
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def test_the_command_sees_the_commit_not_the_edited_tree(tmp_path: Path) -> None:
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git(repo, "init", "-q")
+    (repo / "conf.yaml").write_text("ta: 100\n")
+    _git(repo, "add", "conf.yaml")
+    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c1")
+    (repo / "conf.yaml").write_text("ta: 5\n")  # an edit made while the sweep runs
+
+    def frozen(*command: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["bash", str(FROZEN), *command], cwd=repo, capture_output=True, text=True, check=True)
+
+    first = frozen("cat", "conf.yaml")
+    assert first.stdout == "ta: 100\n"
+    assert "uncommitted changes are not in the snapshot" in first.stderr
+    commit = _git(repo, "rev-parse", "--short=12", "HEAD")
+    snapshot = repo / ".cache" / "snapshots" / commit
+    assert frozen("pwd").stdout.strip() == str(snapshot)
+    # The snapshot's own src/ comes first on the path, and the same commit reuses the snapshot.
+    assert frozen("printenv", "PYTHONPATH").stdout.startswith(f"{snapshot}/src")
+    (snapshot / "marker").write_text("kept")
+    assert frozen("cat", "marker").stdout == "kept"
