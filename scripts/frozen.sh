@@ -1,15 +1,21 @@
 #!/usr/bin/env bash
-# Run a command in a frozen snapshot of HEAD: a git worktree under .cache/snapshots/<commit>
+# Run a command in a frozen snapshot of a commit ($FROZEN_COMMIT, default HEAD): a git worktree
+# under .cache/snapshots/<commit>
 # with this checkout's .venv, so that edits to conf/ or src/ made while a long sweep runs
 # never reach its jobs (each job reads both when it starts). The same commit reuses its
-# snapshot, and with it the snapshot's stage cache: a rerun resumes. Uncommitted changes are
-# not in the snapshot: we say so and go on with HEAD.
+# snapshot, and with it the snapshot's stage cache: a rerun resumes (name the commit the run
+# started on to resume it after new commits). Uncommitted changes are not in the snapshot: we
+# say so and go on with the commit.
 #   scripts/frozen.sh .venv/bin/python run.py -m +sweep=table1_small
+#   FROZEN_COMMIT=6b117bc scripts/frozen.sh ...   # resume a run started at 6b117bc
 set -euo pipefail
 root=$(git rev-parse --show-toplevel)
-commit=$(git -C "$root" rev-parse --short=12 HEAD)
+commit=$(git -C "$root" rev-parse --short=12 --verify "${FROZEN_COMMIT:-HEAD}^{commit}") || {
+  echo "error: FROZEN_COMMIT=${FROZEN_COMMIT:-} is not a commit of this repository" >&2
+  exit 2
+}
 snapshot="$root/.cache/snapshots/$commit"
-if [ -n "$(git -C "$root" status --porcelain --untracked-files=no)" ]; then
+if [ -z "${FROZEN_COMMIT:-}" ] && [ -n "$(git -C "$root" status --porcelain --untracked-files=no)" ]; then
   echo "warning: uncommitted changes are not in the snapshot; it runs commit $commit" >&2
 fi
 if [ ! -e "$snapshot/.git" ]; then

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -34,3 +35,23 @@ def test_the_command_sees_the_commit_not_the_edited_tree(tmp_path: Path) -> None
     assert frozen("printenv", "PYTHONPATH").stdout.startswith(f"{snapshot}/src")
     (snapshot / "marker").write_text("kept")
     assert frozen("cat", "marker").stdout == "kept"
+
+
+def test_a_named_commit_resumes_its_own_snapshot(tmp_path: Path) -> None:
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git(repo, "init", "-q")
+    for text in ("ta: 100\n", "ta: 5\n"):
+        (repo / "conf.yaml").write_text(text)
+        _git(repo, "add", "conf.yaml")
+        _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", text)
+    first = _git(repo, "rev-parse", "HEAD~1")
+
+    def frozen(commit: str, *command: str) -> subprocess.CompletedProcess[str]:
+        env = {**os.environ, "FROZEN_COMMIT": commit}
+        return subprocess.run(["bash", str(FROZEN), *command], cwd=repo, capture_output=True, text=True, env=env)
+
+    assert frozen(first[:7], "cat", "conf.yaml").stdout == "ta: 100\n"
+    assert frozen("HEAD", "cat", "conf.yaml").stdout == "ta: 5\n"
+    bad = frozen("nosuchcommit", "true")
+    assert bad.returncode == 2 and "FROZEN_COMMIT=nosuchcommit is not a commit" in bad.stderr
