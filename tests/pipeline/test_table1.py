@@ -26,6 +26,7 @@ def test_beats_uses_welch_and_never_reached_baselines() -> None:
     assert not beats(noisy, Cell([5000, 5100, 4900, 5050, 4950]))  # P >= 0.1
     assert not beats(Cell([1000, 1100, 900, 1050, math.nan]), slow)  # options failed one trial
     assert beats(fast, Cell([5000, 5200, 4800, math.nan, math.nan]))  # a censored baseline
+    assert not beats(fast, Cell([]))  # a baseline that did not run is not beaten
 
 
 def test_report_shape_and_marks(tmp_path) -> None:
@@ -277,7 +278,8 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
     ]
     md = (out / "table1.md").read_text()
     assert "| pucks_stack2 | 3 | 0.60 +- 0.28 (2/3) | 500 | 20 |" in md
-    assert "| 2 stack -> 3 stack | 3 | **20 +- 0** | - (0/1) | not run |" in md  # Table 1 as before
+    # Not bold: share_weights did not run, so nothing says options beat it.
+    assert "| 2 stack -> 3 stack | 3 | 20 +- 0 | - (0/1) | not run |" in md
     pictures = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png"))
     assert pictures == [
         "table1_curves.png",

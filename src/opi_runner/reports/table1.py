@@ -86,8 +86,8 @@ def beats(options: Cell, baseline: Cell) -> bool:
     from scipy.stats import ttest_ind
 
     a, b = options.reached, baseline.reached
-    if not len(a) or len(a) < len(options.steps):
-        return False
+    if not len(a) or len(a) < len(options.steps) or not baseline.steps:
+        return False  # options missed a trial, or the baseline did not run: nothing to compare
     if not len(b):
         return True
     if len(a) < 2 or len(b) < 2 or a.mean() >= b.mean():
