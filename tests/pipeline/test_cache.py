@@ -266,3 +266,28 @@ def test_temporary_directories_of_dead_writers_are_removed(tmp_path, monkeypatch
     with pytest.raises(ValueError, match="max_age_minutes"):
         cache.remove_stale_temp_dirs(max_age_minutes=0)
     assert StageCache(tmp_path / "absent").remove_stale_temp_dirs() == []
+
+
+def test_an_entry_checked_again_is_not_hashed_again_unless_a_file_changed(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(cache_module, "RACY_SECONDS", 0.0)  # the files were just written
+    monkeypatch.setattr(cache_module, "_DIGESTS", {})
+    hashed: list[str] = []
+    sha256 = cache_module._sha256
+    monkeypatch.setattr(cache_module, "_sha256", lambda path: hashed.append(path.name) or sha256(path))
+    cache = StageCache(tmp_path)
+    path, _ = cache.get_or_compute("plan-0", write_entry)
+    hashed.clear()
+    assert cache.has("plan-0") and cache.has("plan-0")
+    assert sorted(hashed) == ["dataset.npz", "metrics.json", "part.bin", "partition.pkl", "series.json"]
+    time.sleep(0.05)  # past the filesystem's timestamp tick
+    edit_metrics(path)  # same size: only a new hash can tell
+    assert not cache.has("plan-0")
+    assert hashed[-1] == "metrics.json"
+
+
+def test_a_file_changed_just_before_hashing_is_hashed_every_time(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(cache_module, "_DIGESTS", {})  # RACY_SECONDS as shipped: 2 s
+    cache = StageCache(tmp_path)
+    cache.get_or_compute("plan-0", write_entry)
+    assert cache.has("plan-0")
+    assert cache_module._DIGESTS == {}  # written a moment ago: nothing remembered

@@ -57,6 +57,28 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
+# Digests this process already computed, by file identity and change stamps: a job checks an
+# entry up to three times (is it cached, the stage's own check, get_or_compute), and hashing a
+# pucks dataset takes seconds. A file changed after hashing gets a new ctime, so it is hashed
+# again; only files last changed more than RACY_SECONDS before hashing are remembered, so that
+# an edit within the same timestamp tick as the change before it cannot keep an old stamp
+# (git's "racily clean" rule).
+RACY_SECONDS = 2.0
+_DIGESTS: dict[tuple[str, int, int, int, int, int], str] = {}
+
+
+def _verified_sha256(path: Path) -> str:
+    """``_sha256(path)``, remembered for the process while the file's stamps stay the same."""
+    st = path.stat()
+    stamp = (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    if stamp in _DIGESTS:
+        return _DIGESTS[stamp]
+    digest = _sha256(path)
+    if time.time() - max(st.st_mtime, st.st_ctime) > RACY_SECONDS:
+        _DIGESTS[stamp] = digest
+    return digest
+
+
 def write_manifest(directory: Path, key: str) -> None:
     """Record the size and sha256 of every file of an entry (call it last, before publishing)."""
     files = {
@@ -90,7 +112,7 @@ def entry_damage(directory: Path, key: str) -> str | None:
         size = path.stat().st_size
         if size != expected.get("bytes"):
             return f"{path} has {size} bytes, the manifest says {expected.get('bytes')}"
-        if _sha256(path) != expected.get("sha256"):
+        if _verified_sha256(path) != expected.get("sha256"):
             return f"{path} does not match its sha256 in the manifest (edited or corrupted)"
     return None
 
