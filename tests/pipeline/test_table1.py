@@ -287,3 +287,14 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
         "table1_curves/stack2_to_stairs3.png",
         "table1_curves/stack3_to_stairs3.png",
     ]
+
+
+def test_the_caption_names_the_runs_own_window_and_rate(tmp_path) -> None:
+    from opi_runner.reports.table1 import PairCurves, metric_text
+
+    grid = np.arange(3.0)
+    assert metric_text({}) == ">= 80% of a 50-episode window"  # the paper's, when no run says
+    curves = {"stack2_to_stack3": PairCurves(grid, 5, 0.2, {})}
+    assert metric_text(curves) == ">= 20% of a 5-episode window"
+    write_tables(collect_cells([]), tmp_path, "smoke", metric=metric_text(curves))
+    assert "reached in >= 20% of a 5-episode window;" in (tmp_path / "table1.md").read_text()

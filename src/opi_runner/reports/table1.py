@@ -358,10 +358,15 @@ def _paper_text(value: tuple[float, float] | None) -> str:
 
 
 def write_tables(
-    cells: dict[str, dict[str, Cell]], out: Path, scale: str, sources: list[list[str]] | None = None
+    cells: dict[str, dict[str, Cell]],
+    out: Path,
+    scale: str,
+    sources: list[list[str]] | None = None,
+    metric: str = ">= 80% of a 50-episode window",
 ) -> list[list[str]]:
     """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows; with
-    ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md."""
+    ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md.
+    ``metric`` says in the caption what the steps count to (:func:`metric_text`)."""
     out.mkdir(parents=True, exist_ok=True)
     header = (
         ["pair", "trials"]
@@ -389,7 +394,7 @@ def write_tables(
         writer.writerow(header)
         writer.writerows(rows)
     (out / "table1.md").write_text(
-        f"Table 1 (scale={scale}): time steps until the goal was reached in >= 80% of a 50-episode window; "
+        f"Table 1 (scale={scale}): time steps until the goal was reached in {metric}; "
         "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
         "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
         + _md_table(header, md)
@@ -420,12 +425,19 @@ def _sources_md(sources: list[list[str]]) -> str:
     )
 
 
+def metric_text(curves: dict[str, PairCurves]) -> str:
+    """The caption's metric from the runs' own settings (the paper's when no run says)."""
+    settings = sorted({(c.rate, c.window) for c in curves.values()}) or [(TransferConfig.rate, TransferConfig.window)]
+    return " / ".join(f">= {rate:.0%} of a {window}-episode window" for rate, window in settings)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"table1-{args.scale}"
     runs = finished_runs(args.tracking_uri, experiment, HISTORY)
     curves = pair_curves(curve_trials(runs))
-    rows = write_tables(collect_cells(transfer_trials(runs)), args.out, args.scale, source_rows(runs))
+    cells = collect_cells(transfer_trials(runs))
+    rows = write_tables(cells, args.out, args.scale, source_rows(runs), metric_text(curves))
     pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
     print(
