@@ -47,7 +47,7 @@ class Runner:
         return proc
 
     def runs(self, experiment: str = "opi-runner"):
-        from opi_runner.pipeline.tracking import open_client
+        from opi_runner.reports.store import open_client
 
         client = open_client(self.uri)  # waits while a job is still creating the store
         exp = client.get_experiment_by_name(experiment)

@@ -22,6 +22,9 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+# The jobs' and the reports' one way to reach a store (reports may not import the pipeline).
+from opi_runner.reports.store import open_client
+
 PARENT_RUN_FILE = "mlflow_parent_run_id"
 CONFIG_HASH_TAG = "opi.config_hash"
 ERROR_TAG = "opi.error"
@@ -46,32 +49,6 @@ def _retry(fn, *args, **kwargs):
                 raise
             time.sleep(0.2 * (attempt + 1))
     raise AssertionError("unreachable")
-
-
-_READY: set[str] = set()
-
-
-def open_client(uri: str):
-    """An ``MlflowClient`` for ``uri`` whose store is fully created.
-
-    MLflow builds a sqlite store's tables on first contact from any process; two processes
-    doing so at once (a job and a reader polling for its run, two jobs on a fresh store) race
-    on the schema migration and one of them is left with a broken store. A lock file beside
-    the database serialises that first contact; later calls in the process skip it.
-    """
-    import fcntl
-
-    import mlflow
-
-    if uri in _READY or not uri.startswith("sqlite:///"):
-        return mlflow.MlflowClient(uri)
-    database = Path(uri.removeprefix("sqlite:///"))
-    database.parent.mkdir(parents=True, exist_ok=True)
-    with open(f"{database}.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
-        made = mlflow.MlflowClient(uri)  # creates or migrates the tables
-    _READY.add(uri)
-    return made
 
 
 def artifacts_beside(uri: str) -> str:

@@ -1,4 +1,5 @@
-"""The reports' one door to MLflow: finished runs of an experiment, as plain records."""
+"""The reports' one door to MLflow: finished runs of an experiment, as plain records; and the
+first contact with a sqlite store that jobs and reports share (:func:`open_client`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,31 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+_READY: set[str] = set()
+
+
+def open_client(uri: str):
+    """An ``MlflowClient`` for ``uri`` whose store is fully created.
+
+    MLflow builds a sqlite store's tables on first contact from any process; two processes
+    doing so at once (a job and a reader polling for its run, two jobs on a fresh store) race
+    on the schema migration and one of them is left with a broken store. A lock file beside
+    the database serialises that first contact; later calls in the process skip it.
+    """
+    import fcntl
+
+    import mlflow
+
+    if uri in _READY or not uri.startswith("sqlite:///"):
+        return mlflow.MlflowClient(uri)
+    database = Path(uri.removeprefix("sqlite:///"))
+    database.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{database}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        made = mlflow.MlflowClient(uri)  # creates or migrates the tables
+    _READY.add(uri)
+    return made
 
 
 @dataclass(frozen=True)
@@ -25,8 +51,6 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> lis
 
     :raises SystemExit: the experiment does not exist (nothing was run into it).
     """
-    from opi_runner.pipeline.tracking import open_client
-
     if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
         raise SystemExit(f"error: no MLflow store at {uri}; run its `make reproduce-*` first")
     client = open_client(uri)
