@@ -28,6 +28,7 @@ help:
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
+	@echo "make reproduce-fig3 SCALE=... FIG3=wolfe      the same with failures 0.2: split test vs paper's rule"
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
 	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
 	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
@@ -104,9 +105,11 @@ report-fig5: install
 	$(call REPORT,fig5)
 
 # Figure 3: 100 online runs (python run.py env=blocks_world +experiment=fig3 seed=i each).
+# FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe.*
+FIG3_NAME = fig3$(if $(FIG3),_$(FIG3))
 reproduce-fig3: install
-	$(MULTIRUN) +experiment=fig3 +sweep=fig3_$(SCALE) tracking.experiment=fig3-$(SCALE) $(OVERRIDES); \
-	status=$$?; $(call REPORT,fig3) && exit $$status
+	$(MULTIRUN) +experiment=$(FIG3_NAME) +sweep=$(FIG3_NAME)_$(SCALE) tracking.experiment=$(FIG3_NAME)-$(SCALE) $(OVERRIDES); \
+	status=$$?; $(call REPORT,fig3) --name $(FIG3_NAME) && exit $$status
 
 # Blocks world: how many uniform random steps OPI needs to find the exact minimal partition.
 blocks-world-budget: install

@@ -4,6 +4,12 @@ abstraction from all experience every ``rebuild_every`` steps.
 Until the first rebuild the agent acts uniformly at random; after each rebuild it plans in the
 new quotient MDP (SPEC 4). The paper's blocks-world protocol: decision tree, no block-size
 threshold, 100 blocks at most, a rebuild every 3 000 steps, 15 000 steps per task.
+
+Stochastic dynamics (beyond the paper; Wolfe & Barto's blocks world, whose moves fail with
+probability 0.2): every transition is kept, OPI runs with the split test
+(``OPIConfig.split="test"``), the quotient MDP estimates its transition probabilities from the
+counts, and the curve is the real env's reward per step; the level it can reach is
+:func:`optimal_reward_per_step`, the exact optimum of the stochastic model.
 """
 
 from __future__ import annotations
@@ -48,26 +54,36 @@ def run_online_abstraction(
     rebuild_every: int = 3_000,
     seed: int = 0,
     gamma: float = 0.99,
+    deterministic: bool = False,
 ) -> OnlineResult:
     """Act for ``total_steps`` steps, rebuilding the quotient MDP every ``rebuild_every`` steps.
 
+    Every rebuild runs OPI on the experience so far and plans in its quotient MDP, which is
+    probabilistic (transition probabilities estimated from counts) for ``config.split="test"``;
+    the rewards logged are the real env's, stochastic dynamics included.
+
     :param env: an env with array observations and a Discrete action space.
-    :param config: OPI thresholds; ``config.ta`` must be 0 (only distinct pairs are kept).
-    :raises ValueError: ``ta > 0``, non-positive step counts.
+    :param config: OPI thresholds.
+    :param deterministic: the env is known to be deterministic (its exact model says so). Then
+        only the first transition of each (state, action) pair is kept: a repeated pair repeats
+        its whole transition, so OPI with T_a = 0 finds the same blocks on the distinct pairs,
+        and a rebuild costs what the world's size costs, not the run's length (the tree fits
+        fewer rows, so its choice among equally good splits may differ). Otherwise every
+        transition is kept, as the paper does: under noise the counts are the data (the split
+        test compares them, and the classifier of the paper's rule fits the majority outcome).
+    :raises ValueError: ``ta > 0`` with ``deterministic`` (only distinct pairs are kept),
+        non-positive step counts.
     """
-    if config.ta != 0:
+    if deterministic and config.ta != 0:
         raise ValueError(
-            f"run_online_abstraction keeps only distinct (state, action) pairs, so ta must be 0, got {config.ta}"
+            f"run_online_abstraction keeps only distinct (state, action) pairs of a deterministic env, so ta must "
+            f"be 0, got {config.ta}"
         )
     if total_steps < 1 or rebuild_every < 1:
         raise ValueError(f"total_steps and rebuild_every must be >= 1, got {total_steps}, {rebuild_every}")
     rng = np.random.default_rng(seed)
     num_actions = int(env.action_space.n)
     random_actions = rng.integers(num_actions, size=total_steps)
-    # Only the first occurrence of each (state, action) pair is kept: in a deterministic MDP a
-    # repeated pair repeats its whole transition, so OPI with T_a = 0 finds the same blocks on
-    # the distinct pairs, and a rebuild costs what the world's size costs, not the run's length.
-    # (The tree then fits fewer rows, so its choice among equally good splits may differ.)
     seen: set[tuple[bytes, int]] = set()
     obs_log, actions, rewards, next_log, terminated, truncated, is_start = [], [], [], [], [], [], []
     result = OnlineResult(rewards=np.zeros(total_steps))
@@ -91,9 +107,10 @@ def run_online_abstraction(
             )
         action = int(random_actions[t]) if policy is None else policy.act(obs)
         next_obs, reward, term, trunc, _ = env.step(action)
-        pair = (obs.tobytes(), action)
-        if pair not in seen:
-            seen.add(pair)
+        pair = (obs.tobytes(), action) if deterministic else None
+        if pair is None or pair not in seen:
+            if pair is not None:
+                seen.add(pair)
             obs_log.append(obs)
             actions.append(action)
             rewards.append(reward)
@@ -111,30 +128,40 @@ def run_online_abstraction(
     return result
 
 
-def optimal_episode_lengths(model: ExactModel, max_steps: int = 10_000) -> np.ndarray:
-    """Steps an optimal policy takes from each state to the end of its episode (0 for terminal
-    states), following the first maximising action of the exact optimal values."""
-    values = model.optimal_values()
-    nxt = np.where(model.next_state >= 0, model.next_state, 0)
-    q = model.reward + np.where(model.terminal[nxt], 0.0, values[nxt])
-    greedy = nxt[np.arange(model.num_states), np.argmax(np.where(model.next_state >= 0, q, -np.inf), axis=1)]
-    lengths = np.zeros(model.num_states)
-    for _ in range(max_steps):
-        new = np.where(model.terminal, 0.0, 1.0 + np.where(model.terminal[greedy], 0.0, lengths[greedy]))
-        if np.array_equal(new, lengths):
-            break
-        lengths = new
-    return lengths
+def optimal_policy(model: ExactModel) -> np.ndarray:
+    """``(S, A)`` the deterministic policy that takes, in every live state, the first maximising
+    action of the exact optimal (undiscounted) action values; zero rows for terminal states."""
+    q = model.optimal_q()
+    live = np.flatnonzero(~model.terminal)
+    pi = np.zeros(q.shape)
+    pi[live, np.argmax(q[live], axis=1)] = 1.0
+    return pi
 
 
-def optimal_reward_per_step(model: ExactModel, env: gym.Env, samples: int = 20_000, seed: int = 12345) -> float:
+def optimal_episode_lengths(model: ExactModel, horizon: int | None = None) -> np.ndarray:
+    """Expected steps :func:`optimal_policy` takes from each state to the end of its episode
+    (0 for terminal states), within ``horizon`` steps (an env's time limit; None: unlimited).
+    For a deterministic model, the length of the optimal path."""
+    return model.policy_values(optimal_policy(model), horizon=horizon, rewards=1.0)
+
+
+def optimal_reward_per_step(
+    model: ExactModel, env: gym.Env, samples: int = 20_000, seed: int = 12345, horizon: int | None = None
+) -> float:
     """Long-run reward per time step of the optimal policy (the level Figure 3's curve can reach):
-    E[return] / E[length] over the start distribution (renewal-reward), the start states
-    sampled by resetting ``env`` ``samples`` times (the first reset seeded)."""
-    values = model.optimal_values()
-    lengths = optimal_episode_lengths(model)
+    E[return] / E[length] of its episodes over the start distribution (renewal-reward), the
+    start states sampled by resetting ``env`` ``samples`` times (the first reset seeded).
+
+    Both expectations are exact for the model's dynamics, stochastic ones included (policy
+    evaluation of :func:`optimal_policy`, within ``horizon`` steps: the env's time limit, which
+    truncates an episode of a stochastic env with small probability). In blocks world an
+    episode of L steps that reaches the goal returns 101 - L, so the policy of the shortest
+    expected episodes maximises both the return and the rate."""
+    pi = optimal_policy(model)
+    returns = model.policy_values(pi, horizon=horizon)
+    lengths = model.policy_values(pi, horizon=horizon, rewards=1.0)
     starts = [model.state_index(env.reset(seed=seed if i == 0 else None)[0]) for i in range(samples)]
-    return float(values[starts].mean() / lengths[starts].mean())
+    return float(returns[starts].mean() / lengths[starts].mean())
 
 
 def _rebuild(

@@ -2,11 +2,15 @@
 
     make reproduce-fig3 SCALE=paper      # run.py -m +experiment=fig3 +sweep=fig3_paper, then this
     python -m opi_runner.reports.fig3 --scale paper
+    make reproduce-fig3 SCALE=paper FIG3=wolfe   # Wolfe's setting: failures 0.2, both split rules
+    python -m opi_runner.reports.fig3 --scale paper --name fig3_wolfe
 
-Reads the MLflow experiment ``fig3-<scale>`` (one run per seed: ``stages=[online]``) and writes
-``fig3.csv`` (reward per time step over time: mean and std over runs of each bin's
-``online/reward_per_step``), ``fig3_blocks.csv`` (blocks found at each rebuild against the exact
-minimal number) and ``fig3.png``.
+Reads the MLflow experiment ``<name>-<scale>`` (one run per seed, and per split rule where the
+experiment holds both: ``stages=[online]``) and writes ``<name>.csv`` (reward per time step over
+time: mean and std over runs of each bin's ``online/reward_per_step``; with a leading ``split``
+column, one curve per rule, when the runs used more than one ``thresholds.split``),
+``<name>_blocks.csv`` (blocks found at each rebuild against the exact minimal number) and
+``<name>.png``.
 """
 
 from __future__ import annotations
@@ -41,17 +45,20 @@ class OnlineRun:
     minimal_blocks: int
     optimal_reward_per_step: float
     seconds: float = 0.0
+    split: str = "exact"
+    failure_probability: float = 0.0
 
 
 def online_runs(runs: Iterable[Run]) -> list[OnlineRun]:
-    """The online runs in run (seed) order; of two runs of one seed the later one counts."""
-    by_seed: dict[int, OnlineRun] = {}
+    """The online runs in (split rule, seed) order; of two runs of one seed and rule the later one counts."""
+    by_seed: dict[tuple[str, int], OnlineRun] = {}
     for r in runs:
         if "online/reward_per_step" not in r.history:
             continue
         curve, blocks = r.history["online/reward_per_step"], r.history.get("online/num_blocks", [])
         seed = int(r.params["seed"])
-        by_seed[seed] = OnlineRun(
+        split = r.params.get("thresholds.split", "exact")
+        by_seed[split, seed] = OnlineRun(
             run=seed,
             goal_position=int(r.params["env.goal_position"]),
             goal_height=int(r.params["env.goal_height"]),
@@ -62,8 +69,15 @@ def online_runs(runs: Iterable[Run]) -> list[OnlineRun]:
             minimal_blocks=int(r.metrics["online/minimal_blocks"]),
             optimal_reward_per_step=r.metrics["online/optimal_reward_per_step"],
             seconds=r.metrics.get("job/seconds", 0.0),
+            split=split,
+            failure_probability=float(r.params.get("env.kwargs.failure_probability", 0.0)),
         )
-    return [by_seed[s] for s in sorted(by_seed)]
+    return [by_seed[key] for key in sorted(by_seed)]
+
+
+def by_split(runs: list[OnlineRun]) -> dict[str, list[OnlineRun]]:
+    """The runs of each split rule: the split test first, then the paper's rule."""
+    return {split: [r for r in runs if r.split == split] for split in sorted({r.split for r in runs}, reverse=True)}
 
 
 def curve(runs: list[OnlineRun]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -80,58 +94,84 @@ def curve(runs: list[OnlineRun]) -> tuple[np.ndarray, np.ndarray, np.ndarray, fl
     return np.array(runs[0].bin_steps), bins.mean(axis=0), bins.std(axis=0), optimal
 
 
-def write_outputs(runs: list[OnlineRun], out: Path, scale: str) -> None:
-    """fig3.csv (the curve), fig3_blocks.csv (blocks per rebuild) and fig3.png."""
-    steps, mean, std, optimal = curve(runs)
+LABELS = {"exact": "OPI, paper's split rule", "test": "OPI, split test"}
+
+
+def write_outputs(runs: list[OnlineRun], out: Path, scale: str, name: str = "fig3") -> None:
+    """<name>.csv (the curves), <name>_blocks.csv (blocks per rebuild) and <name>.png."""
+    arms = by_split(runs)
+    curves = {split: curve(group) for split, group in arms.items()}
+    several = len(arms) > 1
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "fig3.csv", "w", newline="") as fh:
+    with open(out / f"{name}.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["step", "mean_reward_per_step", "std", "optimal_reward_per_step", "wolfe_reward_per_step"])
-        for s, m, d in zip(steps, mean, std):
-            w.writerow([int(s), f"{m:.4f}", f"{d:.4f}", f"{optimal:.4f}", WOLFE_REWARD_PER_STEP])
-    with open(out / "fig3_blocks.csv", "w", newline="") as fh:
+        head = ["step", "mean_reward_per_step", "std", "optimal_reward_per_step", "wolfe_reward_per_step"]
+        w.writerow(["split", *head] if several else head)
+        for split, (steps, mean, std, optimal) in curves.items():
+            for s, m, d in zip(steps, mean, std):
+                row = [int(s), f"{m:.4f}", f"{d:.4f}", f"{optimal:.4f}", WOLFE_REWARD_PER_STEP]
+                w.writerow([split, *row] if several else row)
+    with open(out / f"{name}_blocks.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["run", "goal_position", "goal_height", "rebuild_step", "num_blocks", "minimal_blocks"])
+        head = ["run", "goal_position", "goal_height", "rebuild_step", "num_blocks", "minimal_blocks"]
+        w.writerow(["split", *head] if several else head)
         for r in runs:
             for step, blocks in zip(r.rebuild_steps, r.num_blocks):
-                w.writerow([r.run, r.goal_position, r.goal_height, step, blocks, r.minimal_blocks])
+                row = [r.run, r.goal_position, r.goal_height, step, blocks, r.minimal_blocks]
+                w.writerow([r.split, *row] if several else row)
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    width = int(steps[0])
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
-    ax.plot(steps, mean, label="OPI, decision tree (ours)")
-    ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    jitter = np.random.default_rng(0)
+    for split, (steps, mean, std, _) in curves.items():
+        label = LABELS.get(split, split) + (f", {len(arms[split])} runs" if several else "") + " (ours)"
+        ax.plot(steps, mean, label=label if several else "OPI, decision tree (ours)")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        found = np.array([r.num_blocks[-1] if r.num_blocks else 0 for r in arms[split]])
+        minimal = np.array([r.minimal_blocks for r in arms[split]])
+        bx.scatter(minimal + jitter.uniform(-0.2, 0.2, len(minimal)), found, s=12, label=LABELS.get(split, split))
+    optimal = float(np.mean([r.optimal_reward_per_step for r in runs]))
     ax.axhline(WOLFE_REWARD_PER_STEP, color="k", ls="--", label=f"Wolfe et al. 2006 ({WOLFE_REWARD_PER_STEP})")
     ax.axhline(optimal, color="g", ls=":", label=f"optimal (exact model, {optimal:.1f})")
+    failures = sorted({r.failure_probability for r in runs})
+    world = "Blocks world" + (f", failure probability {failures[0]:g}" if failures != [0.0] else "")
     ax.set(
         xlabel="time step",
-        ylabel=f"reward per time step (bins of {width})",
-        title=f"Blocks world, {len(runs)} runs ({scale})",
+        ylabel=f"reward per time step (bins of {int(curves[next(iter(curves))][0][0])})",
+        title=f"{world}, {len(runs)} runs ({scale})",
     )
     ax.legend(loc="lower right", fontsize=8)
-    found = np.array([r.num_blocks[-1] if r.num_blocks else 0 for r in runs])
-    minimal = np.array([r.minimal_blocks for r in runs])
-    bx.scatter(minimal + np.random.default_rng(0).uniform(-0.2, 0.2, len(runs)), found, s=12)
-    lim = [0, max(found.max(), minimal.max()) + 5]
+    every = np.array([r.num_blocks[-1] if r.num_blocks else 0 for r in runs] + [r.minimal_blocks for r in runs])
+    lim = [0, every.max() + 5]
     bx.plot(lim, lim, "k:", lw=1)
     bx.set(xlabel="exact minimal blocks", ylabel="blocks found (last rebuild)", title="Blocks found vs minimal")
+    if several:
+        bx.legend(loc="upper left", fontsize=8)
     seconds = sum(r.seconds for r in runs)
     fig.suptitle(f"Figure 3 protocol, {seconds:.0f} s of jobs on this machine", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "fig3.png", dpi=120)
+    fig.savefig(out / f"{name}.png", dpi=120)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = report_parser(__doc__).parse_args(argv)
-    experiment = args.experiment or f"fig3-{args.scale}"
+    parser = report_parser(__doc__)
+    parser.add_argument(
+        "--name",
+        choices=["fig3", "fig3_wolfe"],
+        default="fig3",
+        help="files <name>.csv, ... and the default experiment <name>-<scale> (fig3_wolfe: Wolfe's setting)",
+    )
+    args = parser.parse_args(argv)
+    experiment = args.experiment or f"{args.name}-{args.scale}"
     runs = online_runs(finished_runs(args.tracking_uri, experiment, HISTORY))
-    write_outputs(runs, args.out, args.scale)
-    print(f"fig3 ({args.scale}): {len(runs)} runs -> {args.out}/fig3.csv, fig3_blocks.csv, fig3.png")
+    write_outputs(runs, args.out, args.scale, args.name)
+    name = args.name
+    print(f"{name} ({args.scale}): {len(runs)} runs -> {args.out}/{name}.csv, {name}_blocks.csv, {name}.png")
     return 0
 
 

@@ -50,6 +50,7 @@ def online_stage(cfg: RunConfig, cache: StageCache) -> StageResult:
 
         # The bare env: the protocol runs 15 000 steps per job and needs no wrapper checks.
         env = make_env(cfg.env).unwrapped
+        model = exact_model_for(cfg.env.id, env)
         result = run_online_abstraction(
             env,
             classifier_factory(cfg, env),
@@ -58,6 +59,8 @@ def online_stage(cfg: RunConfig, cache: StageCache) -> StageResult:
             rebuild_every=cfg.online.rebuild_every,
             seed=cfg.seed,
             gamma=cfg.plan.gamma,
+            # Only an env known to be deterministic may keep one transition per pair.
+            deterministic=model is not None and model.is_deterministic,
         )
         np.save(out / "rewards.npy", result.rewards)
         rebuilds = {
@@ -71,10 +74,11 @@ def online_stage(cfg: RunConfig, cache: StageCache) -> StageResult:
             "online/mean_reward_per_step": float(result.rewards.mean()),
             "online/final_num_blocks": float(result.num_blocks[-1]) if result.num_blocks else 0.0,
         }
-        model = exact_model_for(cfg.env.id, env)
         if model is not None:
             metrics["online/minimal_blocks"] = float(minimal_partition(model).num_blocks)
-            metrics["online/optimal_reward_per_step"] = optimal_reward_per_step(model, make_env(cfg.env).unwrapped)
+            metrics["online/optimal_reward_per_step"] = optimal_reward_per_step(
+                model, make_env(cfg.env).unwrapped, horizon=getattr(env, "max_steps", None)
+            )
         (out / "metrics.json").write_text(json.dumps(metrics))
 
     path, cached = cache.get_or_compute(key, compute)
