@@ -8,9 +8,11 @@ experience revisits the 56-60 blocks-world states constantly) are cheaper than d
 The last lines time a large partition: Taxi-v4 (404 reachable states x 6 actions, 753
 minimal state-action blocks) from ``--taxi-steps`` random transitions: State Projection of
 every next state with a tree trained on the exact 753-block labels, and OPI with the tree and a
-1 000-block cap recovering that partition from scratch.
+1 000-block cap recovering that partition from scratch; then one split round (Algorithm 4) of
+10^5 synthetic transitions over 1 000 blocks and 1 000 state blocks.
 
 Run: ``.venv/bin/python bench/bench_opi.py [--steps 20000] [--repeats 3] [--taxi-steps 100000]``
+(with ``PYTHONPATH`` at another tree's ``src``, the same cases time that tree's OPI).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from opi_runner.envs.blocks_world import BlocksWorldEnv
 from opi_runner.envs.exact_model import from_toy_text
 from opi_runner.experience import collect_random
 from opi_runner.homomorphism import minimal_partition, score_partition, store_pair_labels
-from opi_runner.opi import OPIConfig, online_partition_iteration, project_states
+from opi_runner.opi import OPIConfig, _split_round, online_partition_iteration, project_states
 
 
 def best_of(repeats: int, fn: Callable[[], object]) -> float:
@@ -97,6 +99,7 @@ def main() -> None:
     )
     if args.taxi_steps > 0:
         bench_taxi(args.taxi_steps, args.repeats)
+    bench_split_round(args.repeats)
 
 
 def bench_taxi(steps: int, repeats: int) -> None:
@@ -126,6 +129,20 @@ def bench_taxi(steps: int, repeats: int) -> None:
         f"OPI with the tree, cap 1000: {result.num_blocks} blocks (exact on the visited pairs: "
         f"{scores['reference_blocks']}, ARI {scores['ari']:.3f}), {len(result.trace)} classifier fits, "
         f"{seconds:.2f} s ({seconds / len(result.trace):.3f} s per iteration)"
+    )
+
+
+def bench_split_round(repeats: int, n: int = 100_000, num_blocks: int = 1_000, num_keys: int = 1_000) -> None:
+    """One split round over ``num_blocks`` blocks whose transitions reach a few state blocks each."""
+    rng = np.random.default_rng(0)
+    labels = rng.integers(num_blocks, size=n)
+    next_keys = (labels * 7 + rng.integers(4, size=n)) % num_keys
+    counted = np.ones(n, dtype=bool)
+    seconds = best_of(repeats, lambda: _split_round(labels, num_blocks, next_keys, num_keys, counted, 0, 10**6))
+    _, after = _split_round(labels, num_blocks, next_keys, num_keys, counted, 0, 10**6)
+    print(
+        f"split round, {n} transitions, {num_blocks} blocks x {num_keys} state blocks -> {after} blocks: "
+        f"{seconds:.4f} s"
     )
 
 

@@ -197,6 +197,40 @@ def _key_rows(membership: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return rows
 
 
+# Observations at most this wide (feature vectors, state indices) are deduplicated before
+# State Projection: tabular experience revisits its states constantly (10^5 Taxi transitions
+# have 404 distinct next states); images never repeat exactly, so they are scored as they come.
+TABULAR_WIDTH = 256
+
+
+def _distinct_states(states: Observations, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rep, rep_of)``: indices into ``states`` of the distinct states among ``states[index]``
+    (the first of each) and, for every entry of ``index``, the position of its state in ``rep``.
+    Observations wider than :data:`TABULAR_WIDTH` are all taken as distinct."""
+    if obs_len(states) == 0 or len(index) == 0 or obs_rows(obs_take(states, index[:1])).shape[1] > TABULAR_WIDTH:
+        return index, np.arange(len(index))
+    _, rep_of = unique_rows(obs_rows(obs_take(states, index)))
+    first = np.unique(rep_of, return_index=True)[1]
+    return index[first], rep_of
+
+
+def _next_key_rows(membership: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Key rows of the distinct live next states, then one goal row if any transition terminated."""
+    rows = _key_rows(membership, np.zeros(len(membership), dtype=bool))
+    if goal.any():
+        rows = np.concatenate([rows, _key_rows(np.zeros((1, membership.shape[1]), dtype=bool), np.ones(1, bool))])
+    return rows
+
+
+def _transition_keys(row_keys: np.ndarray, goal: np.ndarray, live: np.ndarray, rep_of: np.ndarray) -> np.ndarray:
+    """``(n,)`` key id of every transition's next state from the key ids of :func:`_next_key_rows`."""
+    keys = np.empty(len(goal), dtype=np.int64)
+    keys[live] = row_keys[rep_of]
+    if goal.any():
+        keys[goal] = row_keys[-1]
+    return keys
+
+
 def _split_round(
     labels: np.ndarray,
     num_blocks: int,
@@ -209,24 +243,44 @@ def _split_round(
     """Split every block by "next state in state block c" for c = 0, 1, ... (Algorithm 4).
 
     A split of block b by c is accepted when both parts hold more than ``ta`` counted
-    transitions; the part inside c gets a new id. Stops when ``max_blocks`` is reached.
+    transitions; the part inside c gets a new id (new ids in the order of (c, b)). Stops when
+    ``max_blocks`` is reached.
+
+    Vectorised over blocks and keys (the same partition as looping over c, as Algorithm 4 is written):
+    a part split off by c holds only next key c, so only the original blocks are split, each
+    by its keys in increasing order, and a split of b by c sees the counted transitions of b
+    with key c (``n_in``) against what is left of b (its counted transitions less those split
+    off before c). The only sequential part is that remainder, so the scan runs over the rank
+    of a key within its block, for all blocks at once.
     """
     labels = labels.copy()
-    for c in range(num_keys):
-        if num_blocks >= max_blocks:
-            break
-        in_c = next_keys == c
-        n_in = np.bincount(labels[in_c & counted], minlength=num_blocks)
-        n_out = np.bincount(labels[~in_c & counted], minlength=num_blocks)
-        split = np.flatnonzero((n_in > ta) & (n_out > ta))[: max_blocks - num_blocks]
-        if split.size == 0:
-            continue
-        new_id = np.full(num_blocks, -1, dtype=np.int64)
-        new_id[split] = num_blocks + np.arange(split.size)
-        move = in_c & (new_id[labels] >= 0)
-        labels[move] = new_id[labels[move]]
-        num_blocks += int(split.size)
-    return labels, num_blocks
+    if num_blocks >= max_blocks:
+        return labels, num_blocks
+    # The (block, key) pairs of the counted transitions, sorted by block then key, with counts.
+    codes, n_in = np.unique(labels[counted] * num_keys + next_keys[counted], return_counts=True)
+    block, key = codes // num_keys, codes % num_keys
+    starts = np.flatnonzero(np.r_[True, block[1:] != block[:-1]])
+    sizes = np.diff(np.r_[starts, len(codes)])
+    remaining = np.add.reduceat(n_in, starts) if len(codes) else np.zeros(0, dtype=np.int64)
+    accept = np.zeros(len(codes), dtype=bool)
+    for rank in range(int(sizes.max(initial=0))):
+        group = np.flatnonzero(sizes > rank)  # blocks with a (rank+1)-th key
+        entry = starts[group] + rank
+        ok = (n_in[entry] > ta) & (remaining[group] - n_in[entry] > ta)
+        accept[entry[ok]] = True
+        remaining[group[ok]] -= n_in[entry[ok]]
+    chosen = np.flatnonzero(accept)
+    chosen = chosen[np.lexsort((block[chosen], key[chosen]))][: max_blocks - num_blocks]  # (c, b) order
+    if chosen.size == 0:
+        return labels, num_blocks
+    split_codes = codes[chosen]
+    order = np.argsort(split_codes)
+    split_codes, new_ids = split_codes[order], num_blocks + order
+    transition_codes = labels * num_keys + next_keys
+    where = np.minimum(np.searchsorted(split_codes, transition_codes), len(split_codes) - 1)
+    move = split_codes[where] == transition_codes  # counted or not, as the loop moves them
+    labels[move] = new_ids[where[move]]
+    return labels, num_blocks + int(chosen.size)
 
 
 def g_test(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -412,6 +466,9 @@ def online_partition_iteration(
         fit_rows, fit_observations, fit_actions = slice(None), store.observations, store.actions
     num_blocks = int(labels.max()) + 1
     live = np.flatnonzero(~goal)
+    # State Projection scores each distinct live next state once (``rep``), and keys are built
+    # on those rows; ``rep_of`` maps every live transition to its distinct next state.
+    rep, rep_of = _distinct_states(store.next_observations, live)
 
     trace: list[dict[str, Any]] = []
     stop_reason = "converged"
@@ -424,14 +481,14 @@ def online_partition_iteration(
         metrics = classifier.fit(
             fit_observations, fit_actions, labels[fit_rows], num_blocks, seed=_iteration_seed(seed, iteration)
         )
-        membership, live_conf = project_states(
-            classifier, store.next_observations, num_blocks, config.tc, config.projection_batch_size, live
+        membership, rep_conf = project_states(
+            classifier, store.next_observations, num_blocks, config.tc, config.projection_batch_size, rep
         )
         next_conf = np.ones(n, dtype=np.float32)
-        next_conf[live] = live_conf
-        full_membership = np.zeros((n, num_blocks), dtype=bool)
-        full_membership[live] = membership
-        key_table, next_keys = unique_rows(_key_rows(full_membership, goal))
+        next_conf[live] = rep_conf[rep_of]
+        next_rows = _next_key_rows(membership, goal)
+        key_table, next_row_keys = unique_rows(next_rows)
+        next_keys = _transition_keys(next_row_keys, goal, live, rep_of)
         entry = {"iteration": iteration, "num_blocks": num_blocks, "num_state_blocks": len(key_table)}
         entry.update({key: float(value) for key, value in metrics.items()})
         if final:
@@ -468,12 +525,11 @@ def online_partition_iteration(
     start_membership, _ = project_states(
         classifier, store.observations, num_blocks, config.tc, config.projection_batch_size, starts
     )
-    rows = np.concatenate(
-        [_key_rows(full_membership, goal), _key_rows(start_membership, np.zeros(len(starts), dtype=bool))]
-    )
+    rows = np.concatenate([next_rows, _key_rows(start_membership, np.zeros(len(starts), dtype=bool))])
     key_table, key_ids = unique_rows(rows)
     start_keys = np.full(n, -1, dtype=np.int64)
-    start_keys[starts] = key_ids[n:]
+    start_keys[starts] = key_ids[len(next_rows) :]
+    next_keys = _transition_keys(key_ids[: len(next_rows)], goal, live, rep_of)
     goal_rows = np.flatnonzero(key_table[:, -1])
     if config.split == "test":  # the estimated expected reward of each block
         block_rewards = np.bincount(labels, weights=store.rewards.astype(np.float64), minlength=num_blocks)
@@ -488,7 +544,7 @@ def online_partition_iteration(
         classifier=classifier,
         keys=key_table[:, :-1].copy(),
         goal_key=int(goal_rows[0]) if goal_rows.size else -1,
-        next_keys=key_ids[:n].astype(np.int64),
+        next_keys=next_keys,
         start_keys=start_keys,
         next_confidence=next_conf,
         trace=trace,
