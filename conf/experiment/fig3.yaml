@@ -5,7 +5,7 @@
 #   python run.py env=blocks_world +experiment=fig3            # run 0: task 0 (goal 0, height 0)
 #   python run.py env=blocks_world +experiment=fig3 seed=5     # run 5: task 5 (goal 1, height 1)
 # `make reproduce-fig3` runs 100 of these (multirun_templates/sweep/fig3_<scale>.yaml) and
-# `python -m opi_runner.reports.fig3` aggregates them from MLflow.
+# `python -m opi_runner.reports.fig3` aggregates them from MLflow. Wolfe's setting (failures 0.2): fig3_wolfe.yaml.
 defaults:
   - override /classifier: decision_tree
 
