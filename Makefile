@@ -111,7 +111,7 @@ report-fig5: install
 # FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe.*
 FIG3_NAME = fig3$(if $(FIG3),_$(FIG3))
 reproduce-fig3: install
-	$(MULTIRUN) +experiment=$(FIG3_NAME) +sweep=$(FIG3_NAME)_$(SCALE) tracking.experiment=$(FIG3_NAME)-$(SCALE) $(OVERRIDES); \
+	$(FROZEN_MULTIRUN) +experiment=$(FIG3_NAME) +sweep=$(FIG3_NAME)_$(SCALE) tracking.experiment=$(FIG3_NAME)-$(SCALE) $(OVERRIDES); \
 	status=$$?; $(call REPORT,fig3) --name $(FIG3_NAME) && exit $$status
 
 # Blocks world: how many uniform random steps OPI needs to find the exact minimal partition.
