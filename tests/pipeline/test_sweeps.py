@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -90,6 +91,18 @@ def test_submitit_local_launcher(runner) -> None:
     assert len(kids) == 2 and all(k.info.status == "FINISHED" for k in kids)
 
 
+def _run_statuses(database: Path) -> list[str]:
+    """Run statuses in a sqlite store, read without MLflow (so the poll never creates the store
+    or holds a client across the job's writes); [] while there is no store yet."""
+    import sqlite3
+
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True, timeout=5)) as con:
+            return [status for (status,) in con.execute("SELECT status FROM runs")]
+    except sqlite3.Error:
+        return []
+
+
 def test_sigterm_ends_the_run_killed(runner) -> None:
     args = runner.args("scale=smoke", "collect.steps=2000000", "pictures=false")
     proc = subprocess.Popen(
@@ -102,11 +115,7 @@ def test_sigterm_ends_the_run_killed(runner) -> None:
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
-            try:
-                runs = runner.runs()
-            except Exception:  # noqa: BLE001 - the store may not exist yet
-                runs = []
-            if runs and runs[0].info.status == "RUNNING":
+            if _run_statuses(runner.tmp / "mlflow.db") == ["RUNNING"]:
                 break
             if proc.poll() is not None:
                 raise AssertionError(f"the job ended before its run started:\n{proc.stdout.read()[-3000:]}")
