@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 from stacking import EMPTY, FULL, GOAL, PixelOracle, stacking_quotient
@@ -12,21 +9,13 @@ from stacking import EMPTY, FULL, GOAL, PixelOracle, stacking_quotient
 import opi_runner  # noqa: F401  (registers the opi/ envs)
 from opi_runner.transfer.options import OptionSet
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "options_diagnostics.py"
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("options_diagnostics", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_option_lengths_in_the_three_puck_task():
+def test_option_lengths_in_the_three_puck_task(load_script) -> None:
     options = OptionSet.from_quotient(stacking_quotient(), PixelOracle(56), tc=0.5, rng=0)
     env = gym.make("opi/PucksStack3-v0", num_cells=2, cell_size=28)
     lengths = {
-        target: _script().option_lengths(options[target], env, episodes=5, seed=0) for target in (EMPTY, FULL, GOAL)
+        target: load_script("options_diagnostics").option_lengths(options[target], env, episodes=5, seed=0)
+        for target in (EMPTY, FULL, GOAL)
     }
     np.testing.assert_array_equal(lengths[EMPTY], 0)  # its target holds at the start
     np.testing.assert_array_equal(lengths[FULL], 1)  # pick a puck

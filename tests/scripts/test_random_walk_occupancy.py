@@ -2,24 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
 from opi_runner.envs.exact_model import ExactModel
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "random_walk_occupancy.py"
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("random_walk_occupancy", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_visits_per_step_by_hand() -> None:
+def test_visits_per_step_by_hand(load_script) -> None:
     """Start in 0; there action 0 moves to 1 and action 1 ends the episode; both actions of 1
     end it. A random episode visits 0 once and 1 with probability 1/2: per step 2/3 and 1/3.
     Within a 1-step limit it only ever sees 0."""
@@ -30,12 +18,12 @@ def test_visits_per_step_by_hand() -> None:
         terminal=np.array([False, False, True]),
         start_states=np.array([0]),
     )
-    visits = _script().visits_per_step
+    visits = load_script("random_walk_occupancy").visits_per_step
     np.testing.assert_allclose(visits(model, horizon=100), [2 / 3, 1 / 3, 0.0])
     np.testing.assert_allclose(visits(model, horizon=1), [1.0, 0.0, 0.0])
 
 
-def test_visits_per_step_match_random_experience_on_slippery_4x4() -> None:
+def test_visits_per_step_match_random_experience_on_slippery_4x4(load_script) -> None:
     import gymnasium as gym
 
     from opi_runner.envs.exact_model import from_toy_text
@@ -43,7 +31,7 @@ def test_visits_per_step_match_random_experience_on_slippery_4x4() -> None:
 
     env = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
     model = from_toy_text(env)
-    exact = _script().visits_per_step(model, int(env.spec.max_episode_steps))
+    exact = load_script("random_walk_occupancy").visits_per_step(model, int(env.spec.max_episode_steps))
     steps = 50_000
     store = collect_random(env, steps, seed=0)
     seen = np.bincount(model.state_indices(store.observations), minlength=model.num_states) / steps
