@@ -101,6 +101,11 @@ CASES = [
     (["transfer=stack2_to_stack3"], "run it with env=pucks_stack2"),
     (["env=pucks_stack2", "transfer=stack2_to_stack3", "transfer.method=share_weights"], "use collect=dqn"),
     (["classifier=drn"], "classifier=drn needs the pucks world's image observations"),
+    (
+        ["env=pucks_stack2", "stages=[online]"],
+        "stages=[online] (Figure 3's online abstraction) needs array observations",
+    ),
+    (["env=frozen_lake", "stages=[online]"], "env=frozen_lake has Discrete(16)"),
     (["collect=dqn"], "collect=dqn is the pucks world's fully convolutional DQN"),
     (["env=gym", "collect=mixed"], "collect=mixed needs an env with successful_action_mask()"),
     (["env=gym", "env.id=Pendulum-v1", "~env.kwargs.is_slippery"], "Discrete action space"),

@@ -118,6 +118,10 @@ def _finite_observations(space: gym.Space) -> bool:
     return isinstance(space, (gym.spaces.Discrete, gym.spaces.MultiDiscrete, gym.spaces.MultiBinary))
 
 
+# Spaces whose observations are numpy arrays: what the online stage keys its transitions by.
+_ARRAY_SPACES = (gym.spaces.Box, gym.spaces.MultiDiscrete, gym.spaces.MultiBinary)
+
+
 def preflight(cfg: RunConfig) -> list[str]:
     """Every check that needs no compute: store, cache, device, envs, and that the choices fit
     together. Returns warnings for a run that will work but mean little.
@@ -162,6 +166,11 @@ def preflight(cfg: RunConfig) -> list[str]:
     # is for finite state spaces.
     unscored_continuous = not _finite_observations(space) and exact_model_for(cfg.env.id, env) is None
     env.close()
+    if "online" in cfg.stages and not isinstance(space, _ARRAY_SPACES):
+        raise ConfigError(
+            f"stages=[online] (Figure 3's online abstraction) needs array observations (a Box, MultiDiscrete or "
+            f"MultiBinary space), as env=blocks_world and env=grid_pucks have; env={cfg.env.name} has {space}"
+        )
     if cfg.collect.name == "mixed" and not has_mask:
         raise ConfigError(f"collect=mixed needs an env with successful_action_mask(); env={cfg.env.name} has none")
     check_cached_inputs(cfg, StageCache(cfg.cache_dir))
