@@ -13,10 +13,9 @@ PYTEST_ARGS ?=
 TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
 # Where the reports write.
 OUT ?= results
-# What every reproduce-* multirun gets: the experiment <report>-<scale> in that store.
-MULTIRUN = $(PY) run.py -m tracking.uri=$(TRACKING_URI)
-# Long multiruns run from a frozen snapshot of HEAD (scripts/frozen.sh): edits made meanwhile
-# cannot reach their jobs; the store stays this checkout's.
+# What every reproduce-* multirun gets: the experiment <report>-<scale> in that store, run from a
+# frozen snapshot of HEAD, or of FROZEN_COMMIT=<commit> to resume a run begun there
+# (scripts/frozen.sh): edits made meanwhile cannot reach its jobs; the store stays this checkout's.
 FROZEN_MULTIRUN = scripts/frozen.sh $(CURDIR)/$(PY) run.py -m tracking.uri=$(TRACKING_URI)
 REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) --out $(OUT) --tracking-uri $(TRACKING_URI)
 
@@ -97,8 +96,8 @@ reproduce-table1: install
 report-table1: install
 	$(call REPORT,table1)
 
-# Figure 5: T_a x T_c grids (small: the two panels on 2-puck stacking, mixed experience; paper:
-# 3 tasks, DQN experience).
+# Figure 5: T_a x T_c grids on the 3 tasks with DQN experience (small: the two panels; paper: the
+# full grid).
 reproduce-fig5: install
 	status=0; for t in $(basename $(notdir $(wildcard multirun_templates/sweep/fig5_$(SCALE)*.yaml))); do \
 	  $(FROZEN_MULTIRUN) +sweep=$$t tracking.experiment=fig5-$(SCALE) $(OVERRIDES) || status=1; done; \
