@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -101,7 +102,7 @@ def collect_stage(cfg: RunConfig, cache: StageCache, allowed: bool = True) -> St
     }
     # The DQN's own success rate without exploration (DQN collection only; NaN: not evaluated).
     for name, value in result.read_json("evaluation.json", {}).items():
-        if value == value:
+        if not math.isnan(value):
             result.metrics[f"collect/{name}"] = float(value)
     return result
 
