@@ -74,19 +74,20 @@ def test_cell_text_counts_the_trials_that_reached_the_target() -> None:
     assert Cell([]).text() == "not run"
 
 
-def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
-    def run(method, steps, status="FINISHED", pair="stack2_to_stack3"):
-        metrics = {"transfer/num_timesteps": 5000.0, "transfer/steps_to_80pct": steps}
-        params = {"transfer.name": pair, "transfer.method": method}
-        return {"params": params, "metrics": metrics, "status": status}
+def _trial(method, steps, status="FINISHED", pair="stack2_to_stack3", seed=0):
+    metrics = {"transfer/num_timesteps": 5000.0, "transfer/steps_to_80pct": steps}
+    params = {"transfer.name": pair, "transfer.method": method, "seed": seed}
+    return {"params": params, "metrics": metrics, "status": status}
 
+
+def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
     runs = [
-        run("options", 1000),
-        run("options", 1200),
-        run("baseline", math.nan),  # never reached the target
-        run("baseline", 3000),
-        run("share_weights", 9999, status="FAILED"),  # not counted
-        run("share_weights", 4000, pair="stairs3_to_stack3"),
+        _trial("options", 1000, seed=0),
+        _trial("options", 1200, seed=1),
+        _trial("baseline", math.nan, seed=0),  # never reached the target
+        _trial("baseline", 3000, seed=1),
+        _trial("share_weights", 9999, status="FAILED"),  # not counted
+        _trial("share_weights", 4000, pair="stairs3_to_stack3"),
         {"params": {"transfer.name": "stack2_to_stack3"}, "metrics": {}},  # the sweep's parent
     ]
     uri = make_store(tmp_path, "table1-small", runs)
@@ -100,6 +101,20 @@ def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
         "not run",
     )
     assert rows["stairs 3 -> 3 stack"]["Share weights (ours)"] == "4000 +- 0"
+
+
+def test_a_trial_rerun_from_a_later_commit_counts_once_as_its_latest_run(tmp_path) -> None:
+    """A sweep from a commit whose config differs reruns finished trials as new runs (stage
+    cache hits); the report must not count a (pair, method, seed) twice."""
+    runs = [
+        _trial("options", 1000, seed=0),
+        _trial("options", 3000, seed=1),
+        _trial("options", 1400, seed=0),  # seed 0 again, later: this one counts
+    ]
+    uri = make_store(tmp_path, "table1-small", runs)
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    first = {r["pair"]: r for r in csv.DictReader(open(tmp_path / "out" / "table1.csv"))}["2 stack -> 3 stack"]
+    assert (first["trials"], first["Options (ours)"]) == ("2", "2200 +- 1131")
 
 
 def _yaml(path: Path) -> dict:
@@ -298,3 +313,27 @@ def test_the_caption_names_the_runs_own_window_and_rate(tmp_path) -> None:
     assert metric_text(curves) == ">= 20% of a 5-episode window"
     write_tables(collect_cells([]), tmp_path, "smoke", metric=metric_text(curves))
     assert "reached in >= 20% of a 5-episode window;" in (tmp_path / "table1.md").read_text()
+
+
+def _transfer_key(pair: str, method: str, *extra: str) -> str:
+    from hydra import compose, initialize_config_dir
+
+    from opi_runner.pipeline.checks import load_config
+    from opi_runner.pipeline.stages import transfer_key
+
+    overrides = [f"+table1_pair={pair}", "+sweep=table1_small", f"transfer.method={method}", *extra]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = load_config(compose(config_name="config", overrides=overrides))
+    # The source's stage keys stand in for its cache entries: every source has its own.
+    return transfer_key(cfg, f"collect-{cfg.env.name}", f"partition-{cfg.env.name}")
+
+
+def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
+    """A baseline never reads the source: the three pairs into 3 stack share one cache entry
+    per seed (the paper's table repeats one baseline per target), the other methods do not."""
+    into_stack3 = ["stack2_to_stack3", "stairs3_to_stack3", "component3_to_stack3"]
+    assert len({_transfer_key(pair, "baseline") for pair in into_stack3}) == 1
+    assert _transfer_key("stack2_to_stack3", "baseline") != _transfer_key("stack2_to_stairs3", "baseline")
+    assert _transfer_key("stack2_to_stack3", "baseline") != _transfer_key("stack2_to_stack3", "baseline", "seed=1")
+    for method in ("options", "share_weights"):
+        assert len({_transfer_key(pair, method) for pair in into_stack3}) == 3

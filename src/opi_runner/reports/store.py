@@ -69,6 +69,17 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> lis
     return runs
 
 
+def latest_per(runs: Sequence[Run], keys: Sequence[str]) -> list[Run]:
+    """The latest run of each grid point, a point being the runs' values of the params ``keys``
+    (oldest first, as :func:`finished_runs` gives them).
+
+    A rerun of an unchanged config is skipped by the sweep, but one from a commit whose config
+    differs is a new run of the same point (its stages often come from the stage cache): the
+    report counts each point once, as its latest run."""
+    latest = {tuple(r.params.get(k) for k in keys): r for r in sorted(runs, key=lambda r: r.start_time)}
+    return sorted(latest.values(), key=lambda r: r.start_time)
+
+
 def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
     """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
     root = Path(os.environ.get("OPI_PROJECT_ROOT") or Path(__file__).resolve().parents[3])

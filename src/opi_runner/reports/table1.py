@@ -23,10 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, report_parser
+from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
 from opi_runner.transfer.config import TransferConfig
 
 METHODS = ("options", "baseline", "share_weights")
+#: The params that name one trial of the table (a pair, a method, a seed): its latest run counts.
+TRIAL_PARAMS = ("transfer.name", "transfer.method", "seed")
 METHOD_TITLES = {"options": "Options", "baseline": "Baseline", "share_weights": "Share weights"}
 # The paper's rows in its order: pair config name -> (title, (mean, std) per method, None for
 # "-", never reached; SPEC 6). Which pairs run is multirun_templates/sweep/table1_<scale>.yaml's.
@@ -434,7 +436,7 @@ def metric_text(curves: dict[str, PairCurves]) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"table1-{args.scale}"
-    runs = finished_runs(args.tracking_uri, experiment, HISTORY)
+    runs = latest_per(finished_runs(args.tracking_uri, experiment, HISTORY), TRIAL_PARAMS)
     curves = pair_curves(curve_trials(runs))
     cells = collect_cells(transfer_trials(runs))
     rows = write_tables(cells, args.out, args.scale, source_rows(runs), metric_text(curves))

@@ -14,9 +14,20 @@ from opi_runner.progress import interactive as show_progress
 
 
 def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> str:
-    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and the source."""
+    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and the source.
+
+    A baseline learns the target task from scratch, so its key leaves the source out: the pairs
+    of one target task share its baseline trials, as the paper's Table 1 does (its baseline
+    numbers repeat per target), and a Table 1 sweep trains 20 baselines, not 50."""
+    settings = config_dict(cfg.transfer)
+    if cfg.transfer.method == "baseline":
+        for name in ("name", "source"):
+            settings.pop(name)
+        # The target task's DQN: the collection's settings with the transfer budget.
+        dqn = config_dict(dqn_config(cfg, cfg.transfer.steps))
+        return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
     spec = {
-        "transfer": config_dict(cfg.transfer),
+        "transfer": settings,
         "dqn": config_dict(cfg.collect.dqn),
         "tc": cfg.thresholds.tc,
         "seed": cfg.seed,
