@@ -55,3 +55,39 @@ def test_a_named_commit_resumes_its_own_snapshot(tmp_path: Path) -> None:
     assert frozen("HEAD", "cat", "conf.yaml").stdout == "ta: 5\n"
     bad = frozen("nosuchcommit", "true")
     assert bad.returncode == 2 and "FROZEN_COMMIT=nosuchcommit is not a commit" in bad.stderr
+
+
+def test_a_new_snapshot_reuses_an_earlier_snapshots_stage_cache(tmp_path: Path) -> None:
+    repo = tmp_path / "repo"
+    (repo / "src").mkdir(parents=True)
+    _git(repo, "init", "-q")
+    for text in ("v1\n", "v2\n"):
+        (repo / "src" / "stage.py").write_text(text)
+        _git(repo, "add", "src")
+        _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", text)
+    old, new = _git(repo, "rev-parse", "--short=12", "HEAD~1"), _git(repo, "rev-parse", "--short=12", "HEAD")
+
+    def frozen(*command: str, **env: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            ["bash", str(FROZEN), *command], cwd=repo, capture_output=True, text=True, env={**os.environ, **env}
+        )
+
+    assert frozen("true", FROZEN_COMMIT=old).returncode == 0
+    stages = repo / ".cache" / "snapshots" / old / ".cache" / "stages"
+    for name in ("collect-aa", "partition-bb"):
+        (stages / name).mkdir(parents=True)
+        (stages / name / "MANIFEST.json").write_text("{}")
+        (stages / name / "data").write_text(name)
+    (stages / ".tmp-fit-cc.123@host").mkdir()  # a writer's unpublished output: not reused
+    (stages / "fit-dd").mkdir()  # no manifest: not a published entry
+
+    done = frozen("ls", ".cache/stages", FROZEN_REUSE=old[:7])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["collect-aa", "partition-bb"]
+    assert f"2 entries of {old}'s snapshot reused; src/ files that differ: src/stage.py" in done.stderr
+    linked = repo / ".cache" / "snapshots" / new / ".cache" / "stages" / "collect-aa" / "data"
+    assert linked.read_text() == "collect-aa" and linked.stat().st_nlink == 2  # a hard link, no copy
+    again = frozen("true", FROZEN_REUSE=old)
+    assert "0 entries" in again.stderr  # what the snapshot has is kept
+    bad = frozen("true", FROZEN_REUSE="nosuchcommit")
+    assert bad.returncode == 2 and "FROZEN_REUSE=nosuchcommit is not a commit" in bad.stderr
