@@ -8,7 +8,8 @@ scale:
 plan:
   episodes: 50
 classifier:
-  drn: {steps: 1500, filters: 32, eval_every: 100, batch_size: 64}
+  # Per OPI iteration; an env may ask for more (env.drn_steps).
+  drn: {steps: "${oc.select:env.drn_steps.paper,1500}", filters: 32, eval_every: 100, batch_size: 64}
 collect:
   dqn: {exploration_steps: 40000, buffer_size: 10000, second_stride: 2}
 transfer:

@@ -18,7 +18,8 @@ scale:
 plan:
   episodes: 50
 classifier:
-  drn: {steps: 300, filters: 16, eval_every: 50, batch_size: 64}
+  # Per OPI iteration; an env may ask for more (env.drn_steps).
+  drn: {steps: "${oc.select:env.drn_steps.small,300}", filters: 16, eval_every: 50, batch_size: 64}
 collect:
   dqn:
     exploration_steps: 2500

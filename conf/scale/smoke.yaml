@@ -6,7 +6,8 @@ scale:
 plan:
   episodes: 5
 classifier:
-  drn: {steps: 30, filters: 16, eval_every: 10, batch_size: 32}
+  # Per OPI iteration; an env may ask for more (env.drn_steps).
+  drn: {steps: "${oc.select:env.drn_steps.smoke,30}", filters: 16, eval_every: 10, batch_size: 32}
 collect:
   last_n: 20000
   # One update every 4 steps: CPU seconds, not learning, are what smoke needs.

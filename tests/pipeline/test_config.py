@@ -75,7 +75,7 @@ def _yaml_keys(group: str, option: str) -> list[str]:
 
 def test_every_yaml_key_is_a_setting() -> None:
     keys = set(schema.setting_keys())
-    free = ("env.kwargs.", "env.collect_steps.", "transfer.target_env.kwargs.", "hydra.")
+    free = ("env.kwargs.", "env.collect_steps.", "env.drn_steps.", "transfer.target_env.kwargs.", "hydra.")
     for group in GROUPS:
         for option in options(group):
             for key in _yaml_keys(group, option):
@@ -138,6 +138,9 @@ def test_scales_set_what_their_yaml_says(scale: str) -> None:
     raw = OmegaConf.to_container(OmegaConf.load(CONF / "scale" / f"{scale}.yaml"), resolve=False)
     as_dict = OmegaConf.to_container(OmegaConf.structured(cfg))
     for key in _paths(raw, ""):
+        parent, _, leaf = key.rpartition(".")
+        if OmegaConf.is_interpolation(OmegaConf.select(OmegaConf.create(raw), parent), leaf):
+            continue  # read from the env (test_drn_steps_are_the_scales_unless_the_env_asks_for_more)
         expected = OmegaConf.select(OmegaConf.create(raw), key)
         actual = OmegaConf.select(OmegaConf.create(as_dict), key)
         if key == "collect.dqn.conv_layers" and expected is not None:
@@ -147,6 +150,23 @@ def test_scales_set_what_their_yaml_says(scale: str) -> None:
     # and they differ where the scales are meant to differ
     assert cfg.env.kwargs["num_cells"] == cfg.scale.pucks_cells
     assert cfg.collect.dqn.total_steps == cfg.collect.steps == cfg.env.collect_steps[scale]
+
+
+@pytest.mark.parametrize("scale,default", [("smoke", 30), ("small", 300), ("paper", 1500)])
+def test_drn_steps_are_the_scales_unless_the_env_asks_for_more(scale: str, default: int) -> None:
+    """3-puck images need a longer DRN fit at small than 2-puck ones (conf/env/pucks_*3.yaml);
+    every other env and scale keeps the scale's own budget."""
+    for env in ("pucks_stack2", "blocks_world", "pucks_stack3", "pucks_component3", "pucks_stairs3"):
+        cfg = compose_run(f"env={env}", "classifier=drn", f"scale={scale}")
+        three_pucks = env.endswith("3")
+        assert cfg.classifier.drn.steps == (1000 if three_pucks and scale == "small" else default), (env, scale)
+
+
+def test_env_drn_steps_out_of_range_names_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"^env.drn_steps=.*must map some of smoke, small, paper to >= 1"):
+        compose_run("env=pucks_stack3", "+env.drn_steps.huge=5")
+    with pytest.raises(ConfigError, match=r"^env.drn_steps"):
+        compose_run("env=pucks_stack3", "env.drn_steps.small=0")
 
 
 def test_scales_differ_in_budget() -> None:

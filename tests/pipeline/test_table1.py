@@ -337,3 +337,24 @@ def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
     assert _transfer_key("stack2_to_stack3", "baseline") != _transfer_key("stack2_to_stack3", "baseline", "seed=1")
     for method in ("options", "share_weights"):
         assert len({_transfer_key(pair, method) for pair in into_stack3}) == 3
+
+
+def test_the_drn_budget_of_an_env_reaches_only_the_partition_key() -> None:
+    """``env.drn_steps`` is the DRN's budget, not the env's: a dataset, and a transfer trial from
+    a given partition, keep their cache keys when it changes; the partition does not."""
+    from hydra import compose, initialize_config_dir
+
+    from opi_runner.pipeline.checks import load_config
+    from opi_runner.pipeline.stages import collect_key, transfer_key
+    from opi_runner.pipeline.stages.partition import partition_key
+
+    def keys(*extra: str) -> tuple[str, str, str]:
+        overrides = ["+table1_pair=stack3_to_stairs3", "+sweep=table1_small", "transfer.method=options", *extra]
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = load_config(compose(config_name="config", overrides=overrides))
+        collected = collect_key(cfg)
+        return collected, partition_key(cfg, collected), transfer_key(cfg, collected, "partition-fixed")
+
+    default, longer = keys(), keys("env.drn_steps.small=2000", "transfer.target_env.drn_steps.small=2000")
+    assert default[0] == longer[0] and default[2] == longer[2]
+    assert default[1] != longer[1]

@@ -69,6 +69,9 @@ class EnvConfig:
     goal_height: Optional[int] = None
     # Environment steps collected for OPI at each scale.
     collect_steps: dict[str, int] = field(default_factory=lambda: {"smoke": 300, "small": 3000, "paper": 3000})
+    # DRN training steps per OPI iteration where this env needs more than its scale gives
+    # (conf/scale/<scale>.yaml reads env.drn_steps.<scale>, else its own default).
+    drn_steps: dict[str, int] = field(default_factory=dict)
     max_blocks: int = 10
 
     def __post_init__(self) -> None:
@@ -80,6 +83,8 @@ class EnvConfig:
             raise ValueError(
                 f"collect_steps must map each of {', '.join(SCALES)} to >= 1 steps, got {self.collect_steps}"
             )
+        if not set(self.drn_steps) <= set(SCALES) or min(self.drn_steps.values(), default=1) < 1:
+            raise ValueError(f"drn_steps must map some of {', '.join(SCALES)} to >= 1 steps, got {self.drn_steps}")
         _at_least("max_blocks", self.max_blocks, 2)
 
 

@@ -88,6 +88,14 @@ def config_dict(obj: Any) -> dict[str, Any]:
     return dataclasses.asdict(obj)
 
 
+def env_dict(env_cfg: EnvConfig) -> dict[str, Any]:
+    """An env's settings as a cache key holds them: all but ``drn_steps``, which is the DRN's
+    budget (it reaches the partition stage's key as ``classifier.drn.steps``), not the env's."""
+    settings = config_dict(env_cfg)
+    settings.pop("drn_steps")
+    return settings
+
+
 def episode_series(rewards: np.ndarray, done: np.ndarray) -> dict[str, list[float]]:
     """Per-episode return and length, keyed by the environment step at which each ended."""
     ends = np.flatnonzero(done)

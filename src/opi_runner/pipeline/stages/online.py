@@ -15,7 +15,7 @@ import numpy as np
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.registry import CLASSIFIERS, exact_model_for
 from opi_runner.pipeline.schema import RunConfig
-from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env
+from opi_runner.pipeline.stages.common import StageResult, config_dict, env_dict, make_env
 from opi_runner.pipeline.stages.partition import classifier_factory, opi_config
 
 
@@ -29,7 +29,7 @@ def online_key(cfg: RunConfig) -> str:
     online = config_dict(cfg.online)
     online.pop("bin_steps")
     spec = {
-        "env": config_dict(cfg.env),
+        "env": env_dict(cfg.env),
         "classifier": classifier,
         "thresholds": config_dict(cfg.thresholds),
         "online": online,

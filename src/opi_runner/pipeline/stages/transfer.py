@@ -8,7 +8,7 @@ from pathlib import Path
 
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import RunConfig
-from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config
+from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, env_dict
 from opi_runner.pipeline.stages.partition import load_partition
 from opi_runner.progress import interactive as show_progress
 
@@ -19,7 +19,7 @@ def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> st
     A baseline learns the target task from scratch, so its key leaves the source out: the pairs
     of one target task share its baseline trials, as the paper's Table 1 does (its baseline
     numbers repeat per target), and a Table 1 sweep trains 20 baselines, not 50."""
-    settings = config_dict(cfg.transfer)
+    settings = {**config_dict(cfg.transfer), "target_env": env_dict(cfg.transfer.target_env)}
     if cfg.transfer.method == "baseline":
         for name in ("name", "source"):
             settings.pop(name)
