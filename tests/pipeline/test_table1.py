@@ -358,3 +358,25 @@ def test_the_drn_budget_of_an_env_reaches_only_the_partition_key() -> None:
     default, longer = keys(), keys("env.drn_steps.small=2000", "transfer.target_env.drn_steps.small=2000")
     assert default[0] == longer[0] and default[2] == longer[2]
     assert default[1] != longer[1]
+
+
+def test_share_weights_trials_do_not_depend_on_the_sources_partition() -> None:
+    """Share-weights starts from the source's DQN: other OPI thresholds (another partition)
+    leave its cache key alone, and change the options trial's."""
+
+    def keys(method: str, *extra: str) -> str:
+        from hydra import compose, initialize_config_dir
+
+        from opi_runner.pipeline.checks import load_config
+        from opi_runner.pipeline.stages import collect_key, transfer_key
+        from opi_runner.pipeline.stages.partition import partition_key
+
+        overrides = ["+table1_pair=stack3_to_stairs3", "+sweep=table1_small", f"transfer.method={method}", *extra]
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = load_config(compose(config_name="config", overrides=overrides))
+        collected = collect_key(cfg)
+        return transfer_key(cfg, collected, partition_key(cfg, collected))
+
+    assert keys("share_weights") == keys("share_weights", "thresholds.ta=200", "thresholds.tc=0.5")
+    assert keys("options") != keys("options", "thresholds.ta=200")
+    assert keys("share_weights") != keys("share_weights", "seed=1")

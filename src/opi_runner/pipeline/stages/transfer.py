@@ -14,11 +14,14 @@ from opi_runner.progress import interactive as show_progress
 
 
 def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> str:
-    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and the source.
+    """Cache key of the transfer stage: the pair, the method, the DQN, the seed and what the
+    method reads of the source.
 
     A baseline learns the target task from scratch, so its key leaves the source out: the pairs
     of one target task share its baseline trials, as the paper's Table 1 does (its baseline
-    numbers repeat per target), and a Table 1 sweep trains 20 baselines, not 50."""
+    numbers repeat per target), and a Table 1 sweep trains 20 baselines, not 50. Share-weights
+    reads the source's DQN only (its dataset), not its partition: new OPI thresholds for a
+    source leave its share-weights trials valid."""
     settings = {**config_dict(cfg.transfer), "target_env": env_dict(cfg.transfer.target_env)}
     if cfg.transfer.method == "baseline":
         for name in ("name", "source"):
@@ -26,13 +29,10 @@ def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> st
         # The target task's DQN: the collection's settings with the transfer budget.
         dqn = config_dict(dqn_config(cfg, cfg.transfer.steps))
         return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
-    spec = {
-        "transfer": settings,
-        "dqn": config_dict(cfg.collect.dqn),
-        "tc": cfg.thresholds.tc,
-        "seed": cfg.seed,
-        "device": cfg.device,
-    }
+    spec = {"transfer": settings, "dqn": config_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
+    if cfg.transfer.method == "share_weights":
+        return stage_key("transfer", spec, {"collect": collected_key})
+    spec["tc"] = cfg.thresholds.tc
     return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
 
 
