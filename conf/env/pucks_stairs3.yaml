@@ -8,9 +8,9 @@ kwargs:
   cell_size: 28
   height_noise: 0.0
 collect_steps: {smoke: 500, small: 10000, paper: 800000}
-# The 16-filter DRN of scale=small needs 1000 steps per OPI iteration on 3-puck images: at 300 its
-# validation accuracy falls to 0.88 by the third iteration and OPI splits to the block cap; at
-# 1500 it is 0.998 with its best step at 900-950 (README, "Sources for the 3-puck tasks").
+# The 16-filter DRN of scale=small fits 1000 steps per OPI iteration on 3-puck images: at 300 its
+# validation accuracy falls to 0.88 by the second split; at 1000 it stays above 0.96 up to 6
+# blocks (the best steps of 1500-step fits were 900-950). README, "Sources for the 3-puck tasks".
 drn_steps: {small: 1000}
 # The paper's block cap for the pucks world.
 max_blocks: 10
