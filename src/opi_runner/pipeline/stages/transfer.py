@@ -29,6 +29,7 @@ def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> st
         # The target task's DQN: the collection's settings with the transfer budget.
         dqn = config_dict(dqn_config(cfg, cfg.transfer.steps))
         return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
+    # The collection's DQN settings, as these keys always held them (finished trials stay valid).
     spec = {"transfer": settings, "dqn": config_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
     if cfg.transfer.method == "share_weights":
         return stage_key("transfer", spec, {"collect": collected_key})
