@@ -52,13 +52,14 @@ def test_the_small_templates_are_two_panels_crossing_at_one_cell() -> None:
 
 
 def test_report_reads_finished_planning_runs_from_mlflow(tmp_path) -> None:
-    def run(env, ta, tc, reward, status="FINISHED"):
-        params = {"env.name": env, "thresholds.ta": ta, "thresholds.tc": tc}
+    def run(env, ta, tc, reward, status="FINISHED", seed=0):
+        params = {"env.name": env, "thresholds.ta": ta, "thresholds.tc": tc, "seed": seed}
         return {"params": params, "metrics": {"plan/mean_episode_reward": reward}, "status": status}
 
     runs = [
-        run("pucks_stack2", 0, 0.9, 4.0),
-        run("pucks_stack2", 0, 0.9, 6.0),
+        run("pucks_stack2", 0, 0.9, 4.0, seed=0),
+        run("pucks_stack2", 0, 0.9, 2.0, seed=1),
+        run("pucks_stack2", 0, 0.9, 6.0, seed=1),  # seed 1 rerun later (another commit's config): it counts
         run("pucks_stack2", 100, 0.9, 10.0),
         run("pucks_stack2", 100, 0.9, 0.0, status="FAILED"),  # not counted
         run("pucks_stack3", 100, 0.9, 7.5),

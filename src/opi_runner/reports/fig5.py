@@ -18,9 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, report_parser
+from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
+
+
+#: The params that name one run of the grid (a task, a cell, a seed): its latest run counts.
+CELL_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
 
 
 def planning_runs(runs: Iterable[Run]) -> list[dict]:
@@ -103,7 +107,7 @@ def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]],
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    table = grid_table(planning_runs(finished_runs(args.tracking_uri, experiment)))
+    table = grid_table(planning_runs(latest_per(finished_runs(args.tracking_uri, experiment), CELL_PARAMS)))
     write_outputs(table, args.out, args.scale)
     print(f"wrote {args.out}/fig5.csv and fig5.png ({len(table)} grid cells)")
     return 0
