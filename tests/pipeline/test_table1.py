@@ -315,17 +315,34 @@ def test_the_caption_names_the_runs_own_window_and_rate(tmp_path) -> None:
     assert "reached in >= 20% of a 5-episode window;" in (tmp_path / "table1.md").read_text()
 
 
-def _transfer_key(pair: str, method: str, *extra: str) -> str:
+def _table1_job(pair: str, method: str, *extra: str):
+    """The composed config of one Table 1 job at scale=small (the sweep's template and pair)."""
     from hydra import compose, initialize_config_dir
 
     from opi_runner.pipeline.checks import load_config
-    from opi_runner.pipeline.stages import transfer_key
 
     overrides = [f"+table1_pair={pair}", "+sweep=table1_small", f"transfer.method={method}", *extra]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = load_config(compose(config_name="config", overrides=overrides))
+        return load_config(compose(config_name="config", overrides=overrides))
+
+
+def _transfer_key(pair: str, method: str, *extra: str) -> str:
+    from opi_runner.pipeline.stages import transfer_key
+
+    cfg = _table1_job(pair, method, *extra)
     # The source's stage keys stand in for its cache entries: every source has its own.
     return transfer_key(cfg, f"collect-{cfg.env.name}", f"partition-{cfg.env.name}")
+
+
+def _stage_keys(method: str, *extra: str) -> tuple[str, str, str]:
+    """(collect, partition, transfer) keys of a stack3_to_stairs3 job, computed as the pipeline does."""
+    from opi_runner.pipeline.stages import collect_key, transfer_key
+    from opi_runner.pipeline.stages.partition import partition_key
+
+    cfg = _table1_job("stack3_to_stairs3", method, *extra)
+    collected = collect_key(cfg)
+    partitioned = partition_key(cfg, collected)
+    return collected, partitioned, transfer_key(cfg, collected, partitioned)
 
 
 def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
@@ -342,41 +359,26 @@ def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
 def test_the_drn_budget_of_an_env_reaches_only_the_partition_key() -> None:
     """``env.drn_steps`` is the DRN's budget, not the env's: a dataset, and a transfer trial from
     a given partition, keep their cache keys when it changes; the partition does not."""
-    from hydra import compose, initialize_config_dir
+    from opi_runner.pipeline.stages import transfer_key
 
-    from opi_runner.pipeline.checks import load_config
-    from opi_runner.pipeline.stages import collect_key, transfer_key
-    from opi_runner.pipeline.stages.partition import partition_key
-
-    def keys(*extra: str) -> tuple[str, str, str]:
-        overrides = ["+table1_pair=stack3_to_stairs3", "+sweep=table1_small", "transfer.method=options", *extra]
-        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-            cfg = load_config(compose(config_name="config", overrides=overrides))
-        collected = collect_key(cfg)
-        return collected, partition_key(cfg, collected), transfer_key(cfg, collected, "partition-fixed")
-
-    default, longer = keys(), keys("env.drn_steps.small=2000", "transfer.target_env.drn_steps.small=2000")
-    assert default[0] == longer[0] and default[2] == longer[2]
-    assert default[1] != longer[1]
+    longer = ("env.drn_steps.small=2000", "transfer.target_env.drn_steps.small=2000")
+    (collected, partitioned, _), (collected_longer, partitioned_longer, _) = (
+        _stage_keys("options"),
+        _stage_keys("options", *longer),
+    )
+    assert collected == collected_longer and partitioned != partitioned_longer
+    fixed = "partition-fixed"
+    cfg, cfg_longer = _table1_job("stack3_to_stairs3", "options"), _table1_job("stack3_to_stairs3", "options", *longer)
+    assert transfer_key(cfg, collected, fixed) == transfer_key(cfg_longer, collected_longer, fixed)
 
 
 def test_share_weights_trials_do_not_depend_on_the_sources_partition() -> None:
     """Share-weights starts from the source's DQN: other OPI thresholds (another partition)
     leave its cache key alone, and change the options trial's."""
 
-    def keys(method: str, *extra: str) -> str:
-        from hydra import compose, initialize_config_dir
+    def key(method: str, *extra: str) -> str:
+        return _stage_keys(method, *extra)[2]
 
-        from opi_runner.pipeline.checks import load_config
-        from opi_runner.pipeline.stages import collect_key, transfer_key
-        from opi_runner.pipeline.stages.partition import partition_key
-
-        overrides = ["+table1_pair=stack3_to_stairs3", "+sweep=table1_small", f"transfer.method={method}", *extra]
-        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-            cfg = load_config(compose(config_name="config", overrides=overrides))
-        collected = collect_key(cfg)
-        return transfer_key(cfg, collected, partition_key(cfg, collected))
-
-    assert keys("share_weights") == keys("share_weights", "thresholds.ta=200", "thresholds.tc=0.5")
-    assert keys("options") != keys("options", "thresholds.ta=200")
-    assert keys("share_weights") != keys("share_weights", "seed=1")
+    assert key("share_weights") == key("share_weights", "thresholds.ta=200", "thresholds.tc=0.5")
+    assert key("options") != key("options", "thresholds.ta=200")
+    assert key("share_weights") != key("share_weights", "seed=1")

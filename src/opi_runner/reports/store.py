@@ -71,7 +71,7 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> lis
 
 def latest_per(runs: Sequence[Run], keys: Sequence[str]) -> list[Run]:
     """The latest run of each grid point, a point being the runs' values of the params ``keys``
-    (oldest first, as :func:`finished_runs` gives them).
+    (in any order; the result is oldest first, as :func:`finished_runs` gives runs).
 
     A rerun of an unchanged config is skipped by the sweep, but one from a commit whose config
     differs is a new run of the same point (its stages often come from the stage cache): the
