@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, report_parser
+from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
 
 # The reference code's horizontal line: "the highest mean reward per time step reached by
 # Wolfe et al." (SPEC 6; the constant is not explained there).
@@ -49,30 +49,32 @@ class OnlineRun:
     failure_probability: float = 0.0
 
 
+#: The params that name one run of the protocol: its latest run counts (reports.store.latest_per).
+RUN_PARAMS = ("thresholds.split", "seed")
+
+
 def online_runs(runs: Iterable[Run]) -> list[OnlineRun]:
-    """The online runs in (split rule, seed) order; of two runs of one seed and rule the later one counts."""
-    by_seed: dict[tuple[str, int], OnlineRun] = {}
-    for r in runs:
-        if "online/reward_per_step" not in r.history:
-            continue
+    """The online runs in (split rule, seed) order, each (split rule, seed) once: its latest run."""
+    online = []
+    for r in latest_per([r for r in runs if "online/reward_per_step" in r.history], RUN_PARAMS):
         curve, blocks = r.history["online/reward_per_step"], r.history.get("online/num_blocks", [])
-        seed = int(r.params["seed"])
-        split = r.params.get("thresholds.split", "exact")
-        by_seed[split, seed] = OnlineRun(
-            run=seed,
-            goal_position=int(r.params["env.goal_position"]),
-            goal_height=int(r.params["env.goal_height"]),
-            bin_steps=[s for s, _ in curve],
-            reward_per_step=[v for _, v in curve],
-            rebuild_steps=[s for s, _ in blocks],
-            num_blocks=[int(v) for _, v in blocks],
-            minimal_blocks=int(r.metrics["online/minimal_blocks"]),
-            optimal_reward_per_step=r.metrics["online/optimal_reward_per_step"],
-            seconds=r.metrics.get("job/seconds", 0.0),
-            split=split,
-            failure_probability=float(r.params.get("env.kwargs.failure_probability", 0.0)),
+        online.append(
+            OnlineRun(
+                run=int(r.params["seed"]),
+                goal_position=int(r.params["env.goal_position"]),
+                goal_height=int(r.params["env.goal_height"]),
+                bin_steps=[s for s, _ in curve],
+                reward_per_step=[v for _, v in curve],
+                rebuild_steps=[s for s, _ in blocks],
+                num_blocks=[int(v) for _, v in blocks],
+                minimal_blocks=int(r.metrics["online/minimal_blocks"]),
+                optimal_reward_per_step=r.metrics["online/optimal_reward_per_step"],
+                seconds=r.metrics.get("job/seconds", 0.0),
+                split=r.params.get("thresholds.split", "exact"),
+                failure_probability=float(r.params.get("env.kwargs.failure_probability", 0.0)),
+            )
         )
-    return [by_seed[key] for key in sorted(by_seed)]
+    return sorted(online, key=lambda r: (r.split, r.run))
 
 
 def by_split(runs: list[OnlineRun]) -> dict[str, list[OnlineRun]]:
