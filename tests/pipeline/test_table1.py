@@ -266,18 +266,31 @@ def test_curves_refuse_a_pair_with_mixed_windows(tmp_path) -> None:
 
 
 def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
-    def collected(greedy, rewarded, steps=500):
+    def collected(greedy, rewarded, steps=500, blocks=None, converged=None, ari=None, reward=None):
         metrics = {"collect/rewarded_transitions": rewarded}
         if greedy is not None:
             metrics["collect/greedy_success_rate"] = greedy
+        if blocks is not None:  # the source's partition and plan metrics
+            metrics.update(
+                {
+                    "partition/num_blocks": blocks,
+                    "partition/converged": converged,
+                    "partition/ari": ari,
+                    "plan/mean_episode_reward": reward,
+                }
+            )
         return {"params": {"collect.steps": steps}, "metrics": metrics}
 
     runs = [
         # pucks_stack2 seed 0: two pairs and two methods share one collection: it counts once
-        _transfer_run("stack2_to_stack3", "options", 0, [1, 1], 20, True, collect=collected(0.8, 30)),
-        _transfer_run("stack2_to_stack3", "baseline", 0, [0, 1], 20, collect=collected(0.8, 30)),
-        _transfer_run("stack2_to_stairs3", "options", 0, [0, 1], 20, collect=collected(0.8, 30)),
-        _transfer_run("stack2_to_stack3", "options", 1, [1, 1], 20, True, collect=collected(0.4, 10)),
+        _transfer_run(
+            "stack2_to_stack3", "options", 0, [1, 1], 20, True, collect=collected(0.8, 30, 500, 4, 1, 1.0, 9)
+        ),
+        _transfer_run("stack2_to_stack3", "baseline", 0, [0, 1], 20, collect=collected(0.8, 30, 500, 4, 1, 1.0, 9)),
+        _transfer_run("stack2_to_stairs3", "options", 0, [0, 1], 20, collect=collected(0.8, 30, 500, 4, 1, 1.0, 9)),
+        _transfer_run(
+            "stack2_to_stack3", "options", 1, [1, 1], 20, True, collect=collected(0.4, 10, 500, 10, 0, 0.5, 3)
+        ),
         _transfer_run("stack2_to_stack3", "options", 2, [1, 1], 20, True, collect=collected(None, 20)),
         # an older run: no greedy rate, no collection params or metrics
         _transfer_run("stack3_to_stairs3", "baseline", 0, [0], 10, source="pucks_stack3"),
@@ -288,11 +301,22 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
     sources = list(csv.reader(open(out / "table1_sources.csv")))
     assert sources == [
         table1.SOURCE_HEADER,
-        ["pucks_stack2", "3", "0.60 +- 0.28 (2/3)", "500", "20"],
-        ["pucks_stack3", "1", "n/a", "n/a", "n/a"],
+        # seed 0 converged at 4 blocks, seed 1 hit the cap, seed 2 logged no partition
+        [
+            "pucks_stack2",
+            "3",
+            "0.60 +- 0.28 (2/3)",
+            "500",
+            "20",
+            "7.0 +- 4.2 (2/3)",
+            "1/2",
+            "0.75 +- 0.35 (2/3)",
+            "6.0 +- 4.2 (2/3)",
+        ],
+        ["pucks_stack3", "1", "n/a", "n/a", "n/a", "n/a", "n/a", "n/a", "n/a"],
     ]
     md = (out / "table1.md").read_text()
-    assert "| pucks_stack2 | 3 | 0.60 +- 0.28 (2/3) | 500 | 20 |" in md
+    assert "| pucks_stack2 | 3 | 0.60 +- 0.28 (2/3) | 500 | 20 | 7.0 +- 4.2 (2/3) | 1/2 |" in md
     # Not bold: share_weights did not run, so nothing says options beat it.
     assert "| 2 stack -> 3 stack | 3 | 20 +- 0 | - (0/1) | not run |" in md
     pictures = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png"))

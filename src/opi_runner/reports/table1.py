@@ -318,16 +318,42 @@ def write_curves(curves: dict[str, PairCurves], out: Path, scale: str) -> list[P
     return paths
 
 
-SOURCE_HEADER = ["source", "seeds", "greedy success rate", "collection steps", "rewarded transitions"]
+SOURCE_HEADER = [
+    "source",
+    "seeds",
+    "greedy success rate",
+    "collection steps",
+    "rewarded transitions",
+    "blocks",
+    "converged",
+    "ARI",
+    "planning reward",
+]
+
+#: The source quotient's quality beside the source DQN's: (metric, decimals) of the columns
+#: after "rewarded transitions", as logged by the partition and plan stages.
+SOURCE_PARTITION_METRICS = (("partition/num_blocks", 1), ("partition/ari", 2), ("plan/mean_episode_reward", 1))
+
+
+def _seeds_mean_std(seeds: Sequence[Run], metric: str, digits: int) -> str:
+    """ "mean +- std" of ``metric`` over the seeds' runs, "(k/n)" when only k of the n logged it,
+    "n/a" when none did."""
+    values = [r.metrics[metric] for r in seeds if metric in r.metrics]
+    if not values:
+        return "n/a"
+    return mean_std(values, digits) + (f" ({len(values)}/{len(seeds)})" if len(values) < len(seeds) else "")
 
 
 def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     """One row per source task (``env.name``) of the finished transfer runs: its seeds, the
     source DQN's greedy success rate on its own task after collection
-    (``collect/greedy_success_rate``: mean +- std over the seeds, "(k/n)" when only k of the n
-    seeds logged it), the mean of ``collect.steps`` and of ``collect/rewarded_transitions``;
-    "n/a" where no run logged it. Every (source, seed) counts once (its pairs and methods share
-    one cached collection); of runs that disagree the latest counts."""
+    (``collect/greedy_success_rate``), the mean of ``collect.steps`` and of
+    ``collect/rewarded_transitions``, then the source's OPI partition: its blocks, on how many
+    seeds OPI converged (the others stopped at the block cap), its ARI against the ground truth
+    and the planning reward of its quotient MDP. Means are "mean +- std" over the seeds, "(k/n)"
+    when only k of the n seeds logged the metric, "n/a" where none did. Every (source, seed)
+    counts once (its pairs and methods share one cached collection and partition); of runs that
+    disagree the latest counts."""
     by_source: dict[str, dict[str, Run]] = defaultdict(dict)
     for r in runs:
         if "transfer/num_timesteps" in r.metrics and "env.name" in r.params:
@@ -335,21 +361,23 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     rows = []
     for source in sorted(by_source):
         seeds = list(by_source[source].values())
-        greedy = [r.metrics["collect/greedy_success_rate"] for r in seeds if "collect/greedy_success_rate" in r.metrics]
-        greedy_text = "n/a" if not greedy else mean_std(greedy, 2)
-        if greedy and len(greedy) < len(seeds):
-            greedy_text += f" ({len(greedy)}/{len(seeds)})"
         steps = [float(r.params["collect.steps"]) for r in seeds if "collect.steps" in r.params]
         rewarded = [
             r.metrics["collect/rewarded_transitions"] for r in seeds if "collect/rewarded_transitions" in r.metrics
         ]
+        converged = [r.metrics["partition/converged"] for r in seeds if "partition/converged" in r.metrics]
+        (blocks, ari, reward) = (_seeds_mean_std(seeds, m, d) for m, d in SOURCE_PARTITION_METRICS)
         rows.append(
             [
                 source,
                 str(len(seeds)),
-                greedy_text,
+                _seeds_mean_std(seeds, "collect/greedy_success_rate", 2),
                 f"{np.mean(steps):.0f}" if steps else "n/a",
                 f"{np.mean(rewarded):.0f}" if rewarded else "n/a",
+                blocks,
+                f"{int(sum(converged))}/{len(converged)}" if converged else "n/a",
+                ari,
+                reward,
             ]
         )
     return rows
@@ -422,7 +450,9 @@ def _md_table(header: Sequence[str], lines: Sequence[str]) -> str:
 def _sources_md(sources: list[list[str]]) -> str:
     return (
         "\nSource tasks: the source DQN's greedy success rate on its own task after collection "
-        "(mean +- std over seeds), collection steps and rewarded transitions in its dataset (means).\n\n"
+        "(mean +- std over seeds), collection steps and rewarded transitions in its dataset (means), "
+        "then its OPI partition: blocks, seeds on which OPI converged (the others stopped at the "
+        "block cap), ARI against the ground truth, and the planning reward of its quotient MDP.\n\n"
         + _md_table(SOURCE_HEADER, ["| " + " | ".join(row) + " |" for row in sources])
     )
 
