@@ -9,7 +9,10 @@ creates the store (an existing store is the usual case), then ``--runs`` timed r
 commit's ``run.py``, ``conf/`` and ``src/`` (``git archive``) when ``--baseline`` is given. It
 reports the median wall time and the median CPU time (user + system) of the process: on a
 busy machine the CPU figure is the one to compare. Last, one ``python -X importtime`` run of
-this tree lists the top-level imports that cost the most (cumulative, as Python measures them).
+this tree lists the top-level imports that cost the most (cumulative, as Python measures them),
+and the floor: the same number of bare interpreters that import only the job's third-party
+modules (those that run imported at the top level: hydra, mlflow's store, scikit-learn, ...),
+which no change to this project's code can go below.
 """
 
 from __future__ import annotations
@@ -77,6 +80,43 @@ def import_offenders(stderr: str, top: int) -> list[tuple[float, str]]:
     return sorted(rows, reverse=True)[:top]
 
 
+def third_party_imports(stderr: str) -> list[str]:
+    """The modules a run imported at the top level of ``-X importtime``'s tree that are neither
+    the standard library nor this project, in import order."""
+    names: list[str] = []
+    for line in stderr.splitlines():
+        if not line.startswith("import time:") or "cumulative" in line:
+            continue
+        name = line.split("|")[2].rstrip()
+        root = name.strip().split(".")[0]
+        top_level = len(name) - len(name.lstrip()) <= 1
+        if top_level and root not in sys.stdlib_module_names and root not in ("opi_runner", "_distutils_hack"):
+            names.append(name.strip())
+    return list(dict.fromkeys(names))
+
+
+def import_floor(modules: list[str], runs: int) -> tuple[float, float]:
+    """Median (wall, CPU) seconds of a bare interpreter importing ``modules``; as in the job, an
+    optional module that is not installed (mlflow probes for pyspark) is skipped."""
+    code = (
+        "import importlib\nfor m in %r:\n    try:\n        importlib.import_module(m)\n    except ImportError:\n        pass"
+        % (modules,)
+    )
+    rows = []
+    for _ in range(runs):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-c", code],
+            check=True,
+            env=dict(os.environ, OMP_NUM_THREADS="1"),
+        )
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        rows.append((wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)))
+    return statistics.median(w for w, _ in rows), statistics.median(c for _, c in rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="timed runs per tree")
@@ -109,6 +149,12 @@ def main() -> None:
     print(f"costliest imports of the current tree (cumulative s, -X importtime, one run; top {args.top}):")
     for seconds, module in import_offenders(stderr, args.top):
         print(f"  {seconds:6.2f}  {module}")
+    modules = third_party_imports(stderr)
+    wall, cpu = import_floor(modules, args.runs)
+    print(
+        f"floor: a bare interpreter importing the job's {len(modules)} third-party modules, median wall {wall:6.2f} s   CPU {cpu:6.2f} s"
+    )
+    print(f"  ({', '.join(modules)})")
     load = os.getloadavg()
     print(f"load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 
