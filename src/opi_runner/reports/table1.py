@@ -336,8 +336,8 @@ SOURCE_PARTITION_METRICS = (("partition/num_blocks", 1), ("partition/ari", 2), (
 
 
 def _seeds_mean_std(seeds: Sequence[Run], metric: str, digits: int) -> str:
-    """ "mean +- std" of ``metric`` over the seeds' runs, "(k/n)" when only k of the n logged it,
-    "n/a" when none did."""
+    """The text "mean +- std" of ``metric`` over the seeds' runs, "(k/n)" when only k of the n
+    logged it, "n/a" when none did."""
     values = [r.metrics[metric] for r in seeds if metric in r.metrics]
     if not values:
         return "n/a"
@@ -366,7 +366,7 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
             r.metrics["collect/rewarded_transitions"] for r in seeds if "collect/rewarded_transitions" in r.metrics
         ]
         converged = [r.metrics["partition/converged"] for r in seeds if "partition/converged" in r.metrics]
-        (blocks, ari, reward) = (_seeds_mean_std(seeds, m, d) for m, d in SOURCE_PARTITION_METRICS)
+        blocks, ari, reward = (_seeds_mean_std(seeds, m, d) for m, d in SOURCE_PARTITION_METRICS)
         rows.append(
             [
                 source,
