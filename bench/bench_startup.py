@@ -42,6 +42,16 @@ def extract(rev: str, into: Path) -> Path:
     return into
 
 
+def timed_process(command: list[str], **kwargs) -> tuple[float, float, subprocess.CompletedProcess[str]]:
+    """(wall s, CPU s of the child: user + system, the process) of one subprocess."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True, **kwargs)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), proc
+
+
 def run_job(tree: Path, store: Path, seed: int, overrides: list[str], python_flags: tuple[str, ...] = ()):
     """One ``run.py`` process; returns (wall s, CPU s, stderr)."""
     command = [
@@ -56,14 +66,9 @@ def run_job(tree: Path, store: Path, seed: int, overrides: list[str], python_fla
         *overrides,
     ]
     env = dict(os.environ, PYTHONPATH=str(tree / "src"), OPI_PROJECT_ROOT=str(tree), OMP_NUM_THREADS="1")
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    start = time.perf_counter()
-    proc = subprocess.run(command, cwd=store, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - start
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall, cpu, proc = timed_process(command, cwd=store, env=env)
     if proc.returncode != 0:
         raise SystemExit(f"run.py failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return wall, cpu, proc.stderr
 
 
@@ -102,18 +107,12 @@ def import_floor(modules: list[str], runs: int) -> tuple[float, float]:
         "import importlib\nfor m in %r:\n    try:\n        importlib.import_module(m)\n    except ImportError:\n        pass"
         % (modules,)
     )
+    env = dict(os.environ, OMP_NUM_THREADS="1")
     rows = []
     for _ in range(runs):
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        start = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-c", code],
-            check=True,
-            env=dict(os.environ, OMP_NUM_THREADS="1"),
-        )
-        wall = time.perf_counter() - start
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        rows.append((wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)))
+        wall, cpu, proc = timed_process([sys.executable, "-c", code], env=env)
+        proc.check_returncode()
+        rows.append((wall, cpu))
     return statistics.median(w for w, _ in rows), statistics.median(c for _, c in rows)
 
 
