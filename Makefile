@@ -13,6 +13,9 @@ PYTEST_ARGS ?=
 TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
 # Where the reports write.
 OUT ?= results
+# A report reads the store's finished runs and the run archive committed beside its results
+# ($(OUT)/runs/<experiment>.jsonl), and writes their union back: a store lives in one checkout,
+# the archive carries a table's runs from one checkout (session, machine) to the next.
 # What every reproduce-* multirun gets: the experiment <report>-<scale> in that store, run from a
 # frozen snapshot of HEAD, or of FROZEN_COMMIT=<commit> to resume a run begun there
 # (scripts/frozen.sh): edits made meanwhile cannot reach its jobs; the store stays this checkout's.
@@ -32,9 +35,9 @@ help:
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
 	@echo "make reproduce-fig3 SCALE=... FIG3=wolfe      the same with failures 0.2: split test vs paper's rule"
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
-	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the MLflow store only"
+	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the store and results/runs/ (no job runs)"
 	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
-	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the MLflow store only"
+	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the store and results/runs/ (no job runs)"
 	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks_world_budget.*"
 
 install: $(STAMP)

@@ -16,6 +16,7 @@ from opi_runner.envs.exact_model import ExactModel, stochastic_model
 from opi_runner.online import optimal_episode_lengths, optimal_policy, optimal_reward_per_step, run_online_abstraction
 from opi_runner.opi import OPIConfig
 from opi_runner.reports import fig3
+from opi_runner.reports.store import finished_runs
 
 
 def _chain() -> ExactModel:
@@ -168,7 +169,7 @@ def test_experiment_fig3_is_the_online_library_run_and_the_report_reads_it(runne
         expected.append((online.rewards.reshape(4, 300).mean(axis=1), online.rebuild_steps, online.num_blocks))
     out = tmp_path / "report"
     assert fig3.main(["--experiment", "fig3-toy", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
-    logged = fig3.online_runs(fig3.finished_runs(runner.uri, "fig3-toy", fig3.HISTORY))
+    logged = fig3.online_runs(finished_runs(runner.uri, "fig3-toy", fig3.HISTORY))
     assert [(r.run, r.goal_position, r.goal_height) for r in logged] == [(0, 0, 0), (5, 1, 1)]
     for run, (bins, steps, blocks) in zip(logged, expected):
         np.testing.assert_array_equal(run.reward_per_step, bins)

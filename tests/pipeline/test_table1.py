@@ -12,6 +12,7 @@ import yaml
 from fake_store import make_store
 
 from opi_runner.reports import table1
+from opi_runner.reports.store import finished_runs
 from opi_runner.reports.table1 import Cell, beats, collect_cells, write_tables
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -136,6 +137,35 @@ def test_each_pair_runs_on_its_source_task(pair: str) -> None:
     overrides = _yaml(ROOT / "multirun_templates" / "table1_pair" / f"{pair}.yaml")["defaults"]
     transfer = _yaml(ROOT / "conf" / "transfer" / f"{pair}.yaml")
     assert overrides == [{"override /env": transfer["source"]}, {"override /transfer": pair}]
+    assert table1.TARGETS[pair] == transfer["target"]
+
+
+def test_a_targets_baseline_trials_count_in_every_pair_into_it_once_per_seed(tmp_path) -> None:
+    """The paper repeats one baseline per target: a baseline run under one pair fills the
+    baseline cell of every pair into its target; a seed run under two pairs counts once (its
+    latest run); options and share-weights stay in their own pair's row."""
+    into_stack3 = {"transfer.target": "pucks_stack3"}
+    runs = [
+        _trial("baseline", 4000, pair="component3_to_stack3", seed=0),
+        _trial("baseline", 6000, pair="component3_to_stack3", seed=1),
+        _trial("baseline", 5000, pair="stack2_to_stack3", seed=1),  # seed 1 again, later: it counts
+        _trial("options", 1000, pair="component3_to_stack3", seed=0),
+        _trial("baseline", 9000, pair="stack2_to_stairs3", seed=0),  # another target
+    ]
+    for run in runs[:4]:
+        run["params"].update(into_stack3)
+    uri = make_store(tmp_path, "table1-small", runs)
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    rows = {r["pair"]: r for r in csv.DictReader(open(tmp_path / "out" / "table1.csv"))}
+    for title in ("2 stack -> 3 stack", "stairs 3 -> 3 stack", "component 3 -> 3 stack"):
+        assert rows[title]["Baseline (ours)"] == "4500 +- 707"  # seeds 0 (4000) and 1 (5000)
+    assert rows["component 3 -> 3 stack"]["Options (ours)"] == "1000 +- 0"
+    assert rows["2 stack -> 3 stack"]["Options (ours)"] == "not run"
+    for title in ("2 stack -> stairs 3", "3 stack -> stairs 3", "component 3 -> stairs 3"):
+        assert rows[title]["Baseline (ours)"] == "9000 +- 0"  # no transfer.target param: from the pair's name
+    assert rows["2 stack -> component 3"]["Baseline (ours)"] == "not run"
+    curves = {p.name for p in (tmp_path / "out" / "table1_curves").iterdir()}
+    assert {"stack2_to_stack3.png", "stairs3_to_stack3.png", "stack3_to_stairs3.png"} <= curves
 
 
 @pytest.mark.slow
@@ -208,19 +238,27 @@ def test_mean_curve_holds_stopped_trials_to_the_grid_end(tmp_path) -> None:
         _transfer_run("stack2_to_stack3", "options", 1, [0, 1] * 20, 400),
         _transfer_run("stack2_to_stack3", "baseline", 0, [0] * 40, 400),
         _transfer_run("stack2_to_stack3", "baseline", 1, [], 400),  # no episode ended: no history
-        _transfer_run("stairs3_to_stack3", "baseline", 0, [1], 15),
+        _transfer_run("stairs3_to_stack3", "options", 0, [1], 15),
     ]
     uri = make_store(tmp_path, "table1-smoke", runs)
-    trials = table1.curve_trials(table1.finished_runs(uri, "table1-smoke", table1.HISTORY))
-    assert sorted((t.pair, t.method, t.seed, len(t.ends), t.stopped) for t in trials) == [
-        ("stack2_to_stack3", "baseline", "0", 40, False),
-        ("stack2_to_stack3", "baseline", "1", 0, False),
-        ("stack2_to_stack3", "options", "0", 4, True),
-        ("stack2_to_stack3", "options", "1", 40, False),
-        ("stairs3_to_stack3", "baseline", "0", 1, False),
+    trials = table1.curve_trials(finished_runs(uri, "table1-smoke", table1.HISTORY))
+    # The 3-stack baselines are every 3-stack pair's (table1.trial_pairs), options their pair's.
+    baselines = [
+        (pair, "baseline", seed, ends, False)
+        for pair in table1.PAPER
+        if pair.endswith("_to_stack3")
+        for seed, ends in (("0", 40), ("1", 0))
     ]
+    assert sorted((t.pair, t.method, t.seed, len(t.ends), t.stopped) for t in trials) == sorted(
+        [
+            *baselines,
+            ("stack2_to_stack3", "options", "0", 4, True),
+            ("stack2_to_stack3", "options", "1", 40, False),
+            ("stairs3_to_stack3", "options", "0", 1, False),
+        ]
+    )
     curves = table1.pair_curves(trials)
-    assert list(curves) == ["stack2_to_stack3", "stairs3_to_stack3"]  # the paper's order
+    assert list(curves) == ["stack2_to_stack3", "stairs3_to_stack3", "component3_to_stack3"]  # the paper's order
     pc = curves["stack2_to_stack3"]
     assert (pc.window, pc.rate) == (2, 0.8)
     # One grid for the pair: 0 to the longest trial's end, GRID_POINTS steps.
@@ -238,7 +276,7 @@ def test_mean_curve_holds_stopped_trials_to_the_grid_end(tmp_path) -> None:
         baseline.trials == 2 and baseline.mean[at[400]] == 0.0 and baseline.std[at[400]] == 0.0
     )  # one trial has no value
     assert list(pc.curves) == ["options", "baseline"]  # share_weights did not run
-    assert curves["stairs3_to_stack3"].grid[-1] == 15
+    assert curves["stairs3_to_stack3"].grid[-1] == 400  # its baseline trials ran 400 steps
 
     from matplotlib.figure import Figure
 
@@ -260,7 +298,7 @@ def test_curves_refuse_a_pair_with_mixed_windows(tmp_path) -> None:
             _transfer_run("stack2_to_stack3", "baseline", 0, [1], 10, window=50),
         ],
     )
-    trials = table1.curve_trials(table1.finished_runs(uri, "table1-smoke", table1.HISTORY))
+    trials = table1.curve_trials(finished_runs(uri, "table1-smoke", table1.HISTORY))
     with pytest.raises(SystemExit, match="stack2_to_stack3 differ in transfer.window"):
         table1.pair_curves(trials)
 
@@ -320,11 +358,15 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
     # Not bold: share_weights did not run, so nothing says options beat it.
     assert "| 2 stack -> 3 stack | 3 | 20 +- 0 | - (0/1) | not run |" in md
     pictures = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png"))
+    # A baseline's curve is every pair's into its target (table1.trial_pairs).
     assert pictures == [
         "table1_curves.png",
+        "table1_curves/component3_to_stack3.png",
+        "table1_curves/component3_to_stairs3.png",
         "table1_curves/stack2_to_stack3.png",
         "table1_curves/stack2_to_stairs3.png",
         "table1_curves/stack3_to_stairs3.png",
+        "table1_curves/stairs3_to_stack3.png",
     ]
 
 

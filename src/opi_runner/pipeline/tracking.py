@@ -393,16 +393,3 @@ def finish_parent_run(uri: str, run_id: str, status: str | None = None) -> str:
 def read_parent_run_id(sweep_dir: str | os.PathLike[str]) -> str | None:
     path = Path(sweep_dir, PARENT_RUN_FILE)
     return path.read_text().strip() if path.exists() else None
-
-
-def finished_runs(uri: str, experiment: str, hint: str) -> list:
-    """Every FINISHED run of an experiment (the reports read these); SystemExit with ``hint``
-    when the experiment does not exist."""
-
-    client = open_client(uri)
-    exp = _retry(client.get_experiment_by_name, experiment)
-    if exp is None:
-        raise SystemExit(f"no MLflow experiment {experiment!r} in {uri}: {hint}")
-    return _retry(
-        client.search_runs, [exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000
-    )

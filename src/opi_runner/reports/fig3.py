@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
 # The reference code's horizontal line: "the highest mean reward per time step reached by
 # Wolfe et al." (SPEC 6; the constant is not explained there).
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"{args.name}-{args.scale}"
-    runs = online_runs(finished_runs(args.tracking_uri, experiment, HISTORY))
+    runs = online_runs(report_runs(args.tracking_uri, experiment, HISTORY, parsed_archive(args, experiment)))
     write_outputs(runs, args.out, args.scale, args.name)
     name = args.name
     print(f"{name} ({args.scale}): {len(runs)} runs -> {args.out}/{name}.csv, {name}_blocks.csv, {name}.png")

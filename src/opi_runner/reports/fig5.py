@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
 
@@ -107,7 +107,8 @@ def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]],
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    table = grid_table(planning_runs(latest_per(finished_runs(args.tracking_uri, experiment), CELL_PARAMS)))
+    runs = report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment))
+    table = grid_table(planning_runs(latest_per(runs, CELL_PARAMS)))
     write_outputs(table, args.out, args.scale)
     print(f"wrote {args.out}/fig5.csv and fig5.png ({len(table)} grid cells)")
     return 0

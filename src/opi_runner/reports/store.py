@@ -1,15 +1,19 @@
-"""The reports' one door to MLflow: finished runs of an experiment, as plain records; and the
-first contact with a sqlite store that jobs and reports share (:func:`open_client`)."""
+"""The reports' one door to MLflow: finished runs of an experiment, as plain records; the
+committed archive of those records that lets a report outlive its store (:func:`report_runs`);
+and the first contact with a sqlite store that jobs and reports share (:func:`open_client`)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 _READY: set[str] = set()
+#: The prefixes of the tags a job sets itself (pipeline.job), which the records keep.
+PROJECT_TAGS = ("git.", "opi.")
 
 
 def open_client(uri: str):
@@ -37,25 +41,35 @@ def open_client(uri: str):
 
 @dataclass(frozen=True)
 class Run:
-    """One finished job: its flattened config (``params``), last metric values and the
-    per-step history of the metrics asked for."""
+    """One finished job: its flattened config (``params``), last metric values, the per-step
+    history of the metrics asked for, its MLflow run id, start and end (ms since the epoch), and
+    the project's own tags (``git.*``: the commit it ran; ``opi.*``: its config hash, seed,
+    overrides)."""
 
     params: dict[str, str]
     metrics: dict[str, float]
     history: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
     start_time: int = 0
+    run_id: str = ""
+    tags: dict[str, str] = field(default_factory=dict)
+    end_time: int = 0
 
 
-def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> list[Run]:
+def finished_runs(uri: str, experiment: str, history: Sequence[str] = (), missing_ok: bool = False) -> list[Run]:
     """Every FINISHED run of ``experiment`` (oldest first), with the histories of ``history``.
 
-    :raises SystemExit: the experiment does not exist (nothing was run into it).
+    :raises SystemExit: the store or the experiment does not exist (nothing was run into it),
+        unless ``missing_ok``: then there are no runs.
     """
     if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
+        if missing_ok:
+            return []
         raise SystemExit(f"error: no MLflow store at {uri}; run its `make reproduce-*` first")
     client = open_client(uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
+        if missing_ok:
+            return []
         raise SystemExit(f"error: no MLflow experiment {experiment!r} in {uri}; run its `make reproduce-*` first")
     found = client.search_runs([exp.experiment_id], filter_string="attributes.status = 'FINISHED'", max_results=50_000)
     runs = []
@@ -65,18 +79,113 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = ()) -> lis
             if name in r.data.metrics:
                 points = client.get_metric_history(r.info.run_id, name)
                 series[name] = sorted((int(m.step), float(m.value)) for m in points)
-        runs.append(Run(dict(r.data.params), dict(r.data.metrics), series, int(r.info.start_time)))
+        tags = {k: v for k, v in r.data.tags.items() if k.startswith(PROJECT_TAGS)}
+        runs.append(
+            Run(
+                dict(r.data.params),
+                dict(r.data.metrics),
+                series,
+                int(r.info.start_time),
+                r.info.run_id,
+                tags,
+                int(r.info.end_time or 0),
+            )
+        )
     return runs
 
 
-def latest_per(runs: Sequence[Run], keys: Sequence[str]) -> list[Run]:
+def archive_path(out: Path, experiment: str) -> Path:
+    """Where a report keeps the runs behind it: ``<out>/runs/<experiment>.jsonl``."""
+    return out / "runs" / f"{experiment}.jsonl"
+
+
+def read_archive(path: Path) -> list[Run]:
+    """The runs of an archive (:func:`write_archive`), oldest first; none if it does not exist.
+
+    :raises SystemExit: a line is not a run record (names the file, the line and what is wrong).
+    """
+    if not path.is_file():
+        return []
+    runs = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        try:
+            record = json.loads(line)
+            runs.append(
+                Run(
+                    params={str(k): str(v) for k, v in record["params"].items()},
+                    metrics={str(k): float(v) for k, v in record["metrics"].items()},
+                    history={k: [(int(s), float(v)) for s, v in points] for k, points in record["history"].items()},
+                    start_time=int(record["start_time"]),
+                    run_id=str(record["run_id"]),
+                    tags={str(k): str(v) for k, v in record["tags"].items()},
+                    end_time=int(record["end_time"]),
+                )
+            )
+        except (ValueError, TypeError, KeyError, AttributeError) as error:
+            raise SystemExit(
+                f"error: {path}:{number} is not a run record ({type(error).__name__}: {error}); "
+                "each line is one JSON object with run_id, start_time, end_time, params, metrics, history and tags"
+            ) from None
+    return sorted(runs, key=lambda r: r.start_time)
+
+
+def write_archive(path: Path, runs: Sequence[Run]) -> None:
+    """Write ``runs`` to ``path``, one JSON object per line, oldest first (keys sorted, so that
+    a commit's diff shows the runs that changed). NaN metrics (a target never reached) are
+    written as Python's json writes them. The file is replaced at once: a report stopped
+    midway leaves the old archive."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [
+        json.dumps(
+            {
+                "run_id": r.run_id,
+                "start_time": r.start_time,
+                "end_time": r.end_time,
+                "params": r.params,
+                "metrics": r.metrics,
+                "history": {k: [list(p) for p in v] for k, v in r.history.items()},
+                "tags": r.tags,
+            },
+            sort_keys=True,
+        )
+        for r in sorted(runs, key=lambda r: r.start_time)
+    ]
+    partial = path.with_name(f".{path.name}.tmp")
+    partial.write_text("".join(f"{line}\n" for line in lines))
+    partial.replace(path)
+
+
+def report_runs(uri: str, experiment: str, history: Sequence[str], archive: Path | None) -> list[Run]:
+    """A report's runs: the store's finished runs of ``experiment`` and those kept in
+    ``archive`` (a run in both counts once, as the store has it), oldest first; the union is
+    written back to ``archive``.
+
+    The archive is committed with the report's results: a store lives in one checkout, and a
+    table that takes several sessions' runs (Table 1, Figure 5) would otherwise lose the runs of
+    every checkout but the last. With ``archive`` None only the store counts.
+
+    :raises SystemExit: neither the store nor the archive holds a run of ``experiment``.
+    """
+    kept = read_archive(archive) if archive is not None else []
+    stored = finished_runs(uri, experiment, history, missing_ok=bool(kept))
+    merged = {r.run_id: r for r in kept}
+    merged.update({r.run_id: r for r in stored})
+    runs = sorted(merged.values(), key=lambda r: r.start_time)
+    if archive is not None:
+        write_archive(archive, runs)
+    return runs
+
+
+def latest_per(runs: Sequence[Run], keys: Sequence[str] | Callable[[Run], Hashable]) -> list[Run]:
     """The latest run of each grid point, a point being the runs' values of the params ``keys``
-    (in any order; the result is oldest first, as :func:`finished_runs` gives runs).
+    or, for a callable, its value for the run (in any order; the result is oldest first, as
+    :func:`finished_runs` gives runs).
 
     A rerun of an unchanged config is skipped by the sweep, but one from a commit whose config
     differs is a new run of the same point (its stages often come from the stage cache): the
     report counts each point once, as its latest run."""
-    latest = {tuple(r.params.get(k) for k in keys): r for r in sorted(runs, key=lambda r: r.start_time)}
+    point = keys if callable(keys) else lambda r: tuple(r.params.get(k) for k in keys)
+    latest = {point(r): r for r in sorted(runs, key=lambda r: r.start_time)}
     return sorted(latest.values(), key=lambda r: r.start_time)
 
 
@@ -88,4 +197,19 @@ def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "p
     parser.add_argument("--out", type=Path, default=root / "results")
     parser.add_argument("--tracking-uri", default=f"sqlite:///{root / 'mlflow.db'}")
     parser.add_argument("--experiment", default=None, help="MLflow experiment (default: <report>-<scale>)")
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=None,
+        help="the committed runs the report adds to the store's and keeps up to date "
+        "(default: <out>/runs/<experiment>.jsonl; --no-archive: the store's runs only)",
+    )
+    parser.add_argument("--no-archive", action="store_true", help="read and write no archive")
     return parser
+
+
+def parsed_archive(args: argparse.Namespace, experiment: str) -> Path | None:
+    """The archive ``args`` name for ``experiment`` (:func:`report_parser`), None for none."""
+    if args.no_archive:
+        return None
+    return args.archive or archive_path(args.out, experiment)

@@ -3,11 +3,13 @@
     make reproduce-table1 SCALE=small     # run.py -m +sweep=table1_small, then this report
     python -m opi_runner.reports.table1 --scale small
 
-Reads the MLflow experiment ``table1-<scale>`` and writes ``table1.md``, ``table1.csv`` and
-``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
+Reads the MLflow experiment ``table1-<scale>`` and the runs committed in its archive
+(``<out>/runs/table1-<scale>.jsonl``, :func:`~opi_runner.reports.store.report_runs`) and
+writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
 "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, and
 the paper's numbers beside ours. Beside the table: ``table1_sources.csv`` (also in ``table1.md``),
-the source tasks' DQNs (:func:`source_rows`), and the learning curves of every pair,
+the source tasks' DQNs (:func:`source_rows`), ``table1_runs.csv`` (also in ``table1.md``), the
+commits and hours the trials ran (:func:`run_spans`), and the learning curves of every pair,
 ``table1_curves/<pair>.png`` and the overview ``table1_curves.png`` (:func:`pair_curves`).
 """
 
@@ -23,12 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, finished_runs, latest_per, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.config import TransferConfig
 
 METHODS = ("options", "baseline", "share_weights")
-#: The params that name one trial of the table (a pair, a method, a seed): its latest run counts.
-TRIAL_PARAMS = ("transfer.name", "transfer.method", "seed")
 METHOD_TITLES = {"options": "Options", "baseline": "Baseline", "share_weights": "Share weights"}
 # The paper's rows in its order: pair config name -> (title, (mean, std) per method, None for
 # "-", never reached; SPEC 6). Which pairs run is multirun_templates/sweep/table1_<scale>.yaml's.
@@ -44,6 +44,8 @@ PAPER: dict[str, tuple[str, tuple[tuple[float, float] | None, ...]]] = {
     "component3_to_stack3": ("component 3 -> 3 stack", ((3729, 742), (5335, 1540), (8540, 4908))),
     "component3_to_stairs3": ("component 3 -> stairs 3", ((3310, 627), (4061, 1382), (2918, 328))),
 }
+#: Each pair's target task (``conf/transfer/<pair>.yaml``'s ``target``).
+TARGETS = {pair: "pucks_" + pair.split("_to_", 1)[1] for pair in PAPER}
 P_THRESHOLD = 0.1
 # The per-episode success series of every transfer run (1.0/0.0 at the env step the episode ended).
 HISTORY = ("transfer/success",)
@@ -97,6 +99,31 @@ def beats(options: Cell, baseline: Cell) -> bool:
     return bool(ttest_ind(a, b, equal_var=False).pvalue < P_THRESHOLD)
 
 
+def trial_key(run: Run) -> tuple[str | None, ...]:
+    """What names one trial of the table: its method, seed and pair, or for a baseline its target
+    task instead of its pair. The latest run of a trial counts (:func:`~opi_runner.reports.store.latest_per`)."""
+    method = run.params.get("transfer.method")
+    return (method, _target(run) if method == "baseline" else run.params.get("transfer.name"), run.params.get("seed"))
+
+
+def _target(run: Run) -> str | None:
+    return run.params.get("transfer.target") or TARGETS.get(run.params.get("transfer.name", ""))
+
+
+def trial_pairs(run: Run) -> list[str]:
+    """The rows a transfer run counts in: its pair's; a baseline's, every pair into its target.
+
+    A baseline never reads its source (one cache entry per target and seed,
+    ``test_the_pairs_of_one_target_share_its_baseline_trials``), and the paper's table repeats one
+    baseline per target: a target's baseline trials, run under any of its pairs, are each of its
+    pairs' baseline."""
+    if run.params.get("transfer.method") == "baseline":
+        target = _target(run)
+        return [pair for pair, into in TARGETS.items() if into == target]
+    name = run.params.get("transfer.name")
+    return [name] if name in PAPER else []
+
+
 def collect_cells(runs: Iterable[dict]) -> dict[str, dict[str, Cell]]:
     """Group finished runs by pair and method. Each run: {"pair", "method", "steps_to_80pct"}."""
     cells: dict[str, dict[str, Cell]] = defaultdict(lambda: {m: Cell([]) for m in METHODS})
@@ -107,15 +134,17 @@ def collect_cells(runs: Iterable[dict]) -> dict[str, dict[str, Cell]]:
 
 
 def transfer_trials(runs: Iterable[Run]) -> list[dict]:
-    """The finished transfer runs, as :func:`collect_cells` wants them (NaN: never reached)."""
+    """The finished transfer runs, as :func:`collect_cells` wants them (NaN: never reached), one
+    per row they count in (:func:`trial_pairs`)."""
     return [
         {
-            "pair": r.params.get("transfer.name"),
+            "pair": pair,
             "method": r.params.get("transfer.method"),
             "steps_to_80pct": r.metrics.get("transfer/steps_to_80pct", math.nan),
         }
         for r in runs
         if "transfer/num_timesteps" in r.metrics
+        for pair in trial_pairs(r)
     ]
 
 
@@ -144,17 +173,18 @@ class Trial:
 
 def curve_trials(runs: Iterable[Run]) -> list[Trial]:
     """The finished transfer runs of Table 1's pairs with their ``transfer/success`` history
-    (a run without episodes has none: an empty trial). Window and rate are the runs' own
+    (a run without episodes has none: an empty trial), one per row it counts in
+    (:func:`trial_pairs`). Window and rate are the runs' own
     params (the :class:`~opi_runner.transfer.config.TransferConfig` defaults for runs that
     predate them)."""
     trials = []
     for r in runs:
-        pair, method = r.params.get("transfer.name"), r.params.get("transfer.method")
-        if "transfer/num_timesteps" not in r.metrics or pair not in PAPER or method not in METHODS:
+        method = r.params.get("transfer.method")
+        if "transfer/num_timesteps" not in r.metrics or method not in METHODS:
             continue
         points = r.history.get("transfer/success", [])
         reached = math.isfinite(r.metrics.get("transfer/steps_to_80pct", math.nan))
-        trials.append(
+        trials.extend(
             Trial(
                 pair=pair,
                 method=method,
@@ -166,6 +196,7 @@ def curve_trials(runs: Iterable[Run]) -> list[Trial]:
                 steps=int(r.metrics["transfer/num_timesteps"]),
                 stopped=reached and r.params.get("transfer.stop_at_target") == "True",
             )
+            for pair in trial_pairs(r)
         )
     return trials
 
@@ -383,6 +414,39 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     return rows
 
 
+RUNS_HEADER = ["commit", "from (UTC)", "to (UTC)", "wall hours", "trials", "job hours"]
+
+
+def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
+    """Where the table's trials come from: one row per commit (``git.commit``) and stretch of
+    work on it, a stretch being runs each started within ``gap_hours`` of the end of the one
+    before: the commit, the first start and last end, the wall hours between them, the trials
+    and the hours their jobs ran (``job/seconds``: a trial re-logged from the stage cache takes
+    seconds). Oldest first."""
+    import time
+
+    def stamp(ms: int) -> str:
+        return time.strftime("%Y-%m-%d %H:%M", time.gmtime(ms / 1000))
+
+    trials = sorted((r for r in runs if "transfer/num_timesteps" in r.metrics), key=lambda r: r.start_time)
+    stretches: list[list[Run]] = []
+    last: dict[str, list[Run]] = {}
+    for r in trials:
+        commit = r.tags.get("git.commit", "unknown")[:7]
+        current = last.get(commit)
+        if current is None or r.start_time - max(x.end_time for x in current) > gap_hours * 3.6e6:
+            current = last[commit] = []
+            stretches.append(current)
+        current.append(r)
+    rows = []
+    for group in stretches:
+        start, end = group[0].start_time, max(r.end_time for r in group)
+        job = sum(r.metrics.get("job/seconds", 0.0) for r in group) / 3600
+        commit = group[0].tags.get("git.commit", "unknown")[:7]
+        rows.append([commit, stamp(start), stamp(end), f"{(end - start) / 3.6e6:.2f}", str(len(group)), f"{job:.2f}"])
+    return rows
+
+
 def _paper_text(value: tuple[float, float] | None) -> str:
     return "-" if value is None else f"{value[0]:.0f} +- {value[1]:.0f}"
 
@@ -393,10 +457,12 @@ def write_tables(
     scale: str,
     sources: list[list[str]] | None = None,
     metric: str = ">= 80% of a 50-episode window",
+    spans: list[list[str]] | None = None,
 ) -> list[list[str]]:
     """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows; with
-    ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md.
-    ``metric`` says in the caption what the steps count to (:func:`metric_text`)."""
+    ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md, with
+    ``spans`` (:func:`run_spans`) table1_runs.csv and its table in table1.md. ``metric`` says
+    in the caption what the steps count to (:func:`metric_text`)."""
     out.mkdir(parents=True, exist_ok=True)
     header = (
         ["pair", "trials"]
@@ -429,12 +495,14 @@ def write_tables(
         "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
         + _md_table(header, md)
         + ("" if sources is None else _sources_md(sources))
+        + ("" if spans is None else _spans_md(spans))
     )
-    if sources is not None:
-        with open(out / "table1_sources.csv", "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(SOURCE_HEADER)
-            writer.writerows(sources)
+    for name, head, body in (("table1_sources.csv", SOURCE_HEADER, sources), ("table1_runs.csv", RUNS_HEADER, spans)):
+        if body is not None:
+            with open(out / name, "w", newline="") as fh:
+                writer = csv.writer(fh)
+                writer.writerow(head)
+                writer.writerows(body)
     (out / "table1.tex").write_text(
         "\\begin{tabular}{l|c|ccc|ccc}\n\\hline\n"
         "Task & trials & Options & Baseline & Share weights & Options (paper) & Baseline (paper) & Share weights (paper) \\\\\n"
@@ -457,6 +525,14 @@ def _sources_md(sources: list[list[str]]) -> str:
     )
 
 
+def _spans_md(spans: list[list[str]]) -> str:
+    return (
+        "\nRuns behind the table: per commit and stretch of work, the first trial's start and the "
+        "last one's end, the trials finished, and the hours their jobs ran (n jobs at a time: up to "
+        "n times the wall hours).\n\n" + _md_table(RUNS_HEADER, ["| " + " | ".join(row) + " |" for row in spans])
+    )
+
+
 def metric_text(curves: dict[str, PairCurves]) -> str:
     """The caption's metric from the runs' own settings (the paper's when no run says)."""
     settings = sorted({(c.rate, c.window) for c in curves.values()}) or [(TransferConfig.rate, TransferConfig.window)]
@@ -466,15 +542,17 @@ def metric_text(curves: dict[str, PairCurves]) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = report_parser(__doc__).parse_args(argv)
     experiment = args.experiment or f"table1-{args.scale}"
-    runs = latest_per(finished_runs(args.tracking_uri, experiment, HISTORY), TRIAL_PARAMS)
+    archive = parsed_archive(args, experiment)
+    runs = latest_per(report_runs(args.tracking_uri, experiment, HISTORY, archive), trial_key)
     curves = pair_curves(curve_trials(runs))
     cells = collect_cells(transfer_trials(runs))
-    rows = write_tables(cells, args.out, args.scale, source_rows(runs), metric_text(curves))
+    rows = write_tables(cells, args.out, args.scale, source_rows(runs), metric_text(curves), run_spans(runs))
     pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
     print(
-        f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_sources.csv, "
+        f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_sources.csv, table1_runs.csv, "
         f"table1_curves.png and {len(pictures) - 1} pair figures in table1_curves/"
+        + ("" if archive is None else f"; the runs behind them: {archive}")
     )
     return 0
 

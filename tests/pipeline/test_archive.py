@@ -1,0 +1,137 @@
+"""The committed run archive: a report outlives its MLflow store, and sessions' runs add up."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+from fake_store import make_store
+
+from opi_runner.reports import fig5, table1
+from opi_runner.reports.store import Run, read_archive, write_archive
+
+
+def _trial(method: str, steps: float, seed: int, pair: str = "stack2_to_stack3", start_time: int = 1000) -> dict:
+    return {
+        "params": {"transfer.name": pair, "transfer.method": method, "seed": seed},
+        "metrics": {"transfer/num_timesteps": 5000.0, "transfer/steps_to_80pct": steps},
+        "history": {"transfer/success": [(100, 0.0), (250, 1.0)]},
+        "tags": {"git.commit": "c0ffee", "opi.seed": str(seed), "mlflow.user": "someone"},
+        "start_time": start_time,
+    }
+
+
+def _table(out: Path) -> dict[str, dict[str, str]]:
+    return {r["pair"]: r for r in csv.DictReader(open(out / "table1.csv"))}
+
+
+def _report(uri: str, out: Path, *extra: str) -> None:
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(out), *extra]) == 0
+
+
+def test_the_report_rebuilds_from_its_archive_once_the_store_is_gone(tmp_path) -> None:
+    uri = make_store(
+        tmp_path, "table1-small", [_trial("options", 1000, 0), _trial("options", math.nan, 1, start_time=1001)]
+    )
+    out = tmp_path / "results"
+    _report(uri, out)
+    archive = out / "runs" / "table1-small.jsonl"
+    kept = read_archive(archive)
+    assert len(kept) == 2 and kept[0].history == {"transfer/success": [(100, 0.0), (250, 1.0)]}
+    assert kept[0].tags == {"git.commit": "c0ffee", "opi.seed": "0"}  # the project's tags: which commit ran it
+    before = (out / "table1.csv").read_text()
+    Path(uri.removeprefix("sqlite:///")).unlink()  # a fresh checkout: no store, the committed archive
+    (out / "table1.csv").unlink()
+    _report(uri, out)
+    assert (out / "table1.csv").read_text() == before
+    assert _table(out)["2 stack -> 3 stack"]["Options (ours)"] == "1000 +- 0 (1/2)"  # the NaN trial survives
+
+
+def test_a_later_sessions_runs_add_to_the_archive_and_its_reruns_replace_them(tmp_path) -> None:
+    out = tmp_path / "results"
+    first = tmp_path / "first"
+    first.mkdir()
+    _report(make_store(first, "table1-small", [_trial("options", 1000, 0), _trial("options", 3000, 1)]), out)
+    second = tmp_path / "second"
+    second.mkdir()
+    later = [
+        _trial("options", 2000, 1, start_time=5000),  # seed 1 rerun: the latest run counts
+        _trial("baseline", 4000, 0, start_time=5001),
+        _trial("share_weights", 6000, 0, pair="component3_to_stack3", start_time=5002),
+    ]
+    uri = make_store(second, "table1-small", later)
+    _report(uri, out)
+    rows = _table(out)
+    assert rows["2 stack -> 3 stack"]["Options (ours)"] == "1500 +- 707"  # seeds 0 (1000) and 1 (2000)
+    assert rows["2 stack -> 3 stack"]["Baseline (ours)"] == "4000 +- 0"
+    assert rows["component 3 -> 3 stack"]["Share weights (ours)"] == "6000 +- 0"
+    assert len(read_archive(out / "runs" / "table1-small.jsonl")) == 5  # every run is kept
+    # The same store reported twice: each of its runs once.
+    _report(uri, out)
+    assert len(read_archive(out / "runs" / "table1-small.jsonl")) == 5
+
+
+def test_no_archive_reads_and_writes_only_the_store(tmp_path) -> None:
+    out = tmp_path / "results"
+    write_archive(out / "runs" / "table1-small.jsonl", [Run({"transfer.name": "x"}, {}, {}, 1, "old")])
+    _report(make_store(tmp_path, "table1-small", [_trial("options", 1000, 0)]), out, "--no-archive")
+    assert [r.run_id for r in read_archive(out / "runs" / "table1-small.jsonl")] == ["old"]
+    assert _table(out)["2 stack -> 3 stack"]["trials"] == "1"
+
+
+def test_an_archive_round_trips_runs_with_nan_metrics_and_histories(tmp_path) -> None:
+    runs = [
+        Run({"seed": "0"}, {"transfer/steps_to_80pct": math.nan, "a": 1.5}, {"s": [(1, 0.0), (2, 1.0)]}, 7, "r1"),
+        Run({"seed": "1"}, {}, {}, 3, "r0"),
+    ]
+    write_archive(tmp_path / "a.jsonl", runs)
+    back = read_archive(tmp_path / "a.jsonl")
+    assert [r.run_id for r in back] == ["r0", "r1"]  # oldest first
+    assert math.isnan(back[1].metrics["transfer/steps_to_80pct"])
+    assert back[1].history == {"s": [(1, 0.0), (2, 1.0)]} and back[1].params == {"seed": "0"}
+
+
+@pytest.mark.parametrize(
+    "line,problem",
+    [("not json", "JSONDecodeError"), ('{"run_id": "x"}', "KeyError"), ("[1, 2]", "TypeError")],
+)
+def test_a_corrupt_archive_names_its_file_and_line(tmp_path, line: str, problem: str) -> None:
+    archive = tmp_path / "results" / "runs" / "fig5-small.jsonl"
+    write_archive(archive, [Run({"env.name": "pucks_stack2"}, {}, {}, 1, "ok")])
+    archive.write_text(archive.read_text() + line + "\n")
+    with pytest.raises(SystemExit, match=rf"fig5-small.jsonl:2 is not a run record \({problem}"):
+        fig5.main(["--scale", "small", "--tracking-uri", "sqlite:///nowhere.db", "--out", str(tmp_path / "results")])
+
+
+def test_without_store_or_archive_the_report_says_to_run_the_sweep(tmp_path) -> None:
+    with pytest.raises(SystemExit, match="no MLflow store"):
+        _report(f"sqlite:///{tmp_path / 'missing.db'}", tmp_path / "results")
+
+
+def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
+    hour = 3_600_000
+
+    def run(commit: str, start: float, end: float, seconds: float) -> dict:
+        spec = _trial("options", 1000, int(start * 4), start_time=int(start * hour))  # a seed each
+        spec.update(end_time=int(end * hour), tags={"git.commit": commit + "0" * 33})
+        spec["metrics"]["job/seconds"] = seconds
+        return spec
+
+    runs = [
+        run("aaaaaaa", 100.0, 100.5, 1800),
+        run("aaaaaaa", 100.25, 101.0, 2700),  # overlaps: two jobs at a time
+        run("bbbbbbb", 101.0, 101.5, 1800),
+        run("aaaaaaa", 103.0, 103.5, 1800),  # 2 h after aaaaaaa's last end: a new stretch
+    ]
+    out = tmp_path / "results"
+    _report(make_store(tmp_path, "table1-small", runs), out)
+    spans = list(csv.reader(open(out / "table1_runs.csv")))
+    assert spans == [
+        table1.RUNS_HEADER,
+        ["aaaaaaa", "1970-01-05 04:00", "1970-01-05 05:00", "1.00", "2", "1.25"],
+        ["bbbbbbb", "1970-01-05 05:00", "1970-01-05 05:30", "0.50", "1", "0.50"],
+        ["aaaaaaa", "1970-01-05 07:00", "1970-01-05 07:30", "0.50", "1", "0.50"],
+    ]
+    assert "| aaaaaaa | 1970-01-05 04:00 | 1970-01-05 05:00 | 1.00 | 2 | 1.25 |" in (out / "table1.md").read_text()
