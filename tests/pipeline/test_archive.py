@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -135,3 +136,21 @@ def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
         ["aaaaaaa", "1970-01-05 07:00", "1970-01-05 07:30", "0.50", "1", "0.50"],
     ]
     assert "| aaaaaaa | 1970-01-05 04:00 | 1970-01-05 05:00 | 1.00 | 2 | 1.25 |" in (out / "table1.md").read_text()
+
+
+COMMITTED = {"table1-small": ("table1.csv", "table1_sources.csv", "table1_runs.csv")}
+
+
+@pytest.mark.parametrize("experiment", sorted(COMMITTED))
+def test_the_committed_tables_are_what_their_archive_gives(tmp_path, experiment: str) -> None:
+    """Every number of the committed table comes from the committed runs: the report, on the
+    archive alone (no store: a fresh clone), writes the committed files byte for byte."""
+    results = Path(__file__).resolve().parents[2] / "results"
+    out = tmp_path / "results"
+    (out / "runs").mkdir(parents=True)
+    shutil.copy(results / "runs" / f"{experiment}.jsonl", out / "runs")
+    report, scale = experiment.rsplit("-", 1)
+    main = {"table1": table1.main, "fig5": fig5.main}[report]
+    assert main(["--scale", scale, "--tracking-uri", f"sqlite:///{tmp_path / 'no-store.db'}", "--out", str(out)]) == 0
+    for name in COMMITTED[experiment]:
+        assert (out / name).read_text() == (results / name).read_text(), name

@@ -114,6 +114,17 @@ CASES = [
     (["env=gym", "env.kwargs.nope=1"], "env.kwargs"),
     (["scale=smoke", "stages=[partition]"], "add collect to stages"),
     (["scale=smoke", "stages=[plan]"], "add collect to stages"),
+    # options read the source's partition: with stages=[transfer] it must be cached
+    (
+        [
+            "scale=smoke",
+            "env=pucks_stack2",
+            "transfer=stack2_to_stack3",
+            "transfer.method=options",
+            "stages=[transfer]",
+        ],
+        "add collect to stages",
+    ),
     # two keys in one argument: the hint spells the sweep out, keeping the other arguments
     (["thresholds.ta=0,50,tc=0.9,0.99"], "thresholds.ta=0,50 thresholds.tc=0.9,0.99"),
     (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -180,13 +181,15 @@ def test_table1_smoke_multirun_then_report(runner, tmp_path) -> None:
     out = tmp_path / "results"
     assert table1.main(["--scale", "smoke", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
     rows = {r["pair"]: r for r in csv.DictReader(open(out / "table1.csv"))}
+    shared = {p for p in table1.PAPER if table1.TARGETS[p] in {table1.TARGETS[q] for q in pairs}}
     for pair, (title, _) in table1.PAPER.items():
         ran = not any(v == "not run" for k, v in rows[title].items() if k.endswith("(ours)"))
-        assert ran == (pair in pairs) and rows[title]["trials"] == ("1" if pair in pairs else "0")
+        # The pairs into the same targets show the baseline trials too (table1.trial_pairs).
+        assert ran == (pair in pairs) and rows[title]["trials"] == ("1" if pair in shared else "0")
     sources = {r["source"]: r for r in csv.DictReader(open(out / "table1_sources.csv"))}
     assert list(sources) == ["pucks_stack2"] and sources["pucks_stack2"]["seeds"] == "1"
     assert sources["pucks_stack2"]["greedy success rate"] != "n/a"  # the source collection logs it
-    assert sorted(p.name for p in (out / "table1_curves").iterdir()) == sorted(f"{p}.png" for p in pairs)
+    assert sorted(p.name for p in (out / "table1_curves").iterdir()) == sorted(f"{p}.png" for p in shared)
     kids = [k for k in runner.runs("table1-smoke") if "mlflow.parentRunId" in k.data.tags]
     assert all(k.info.status == "FINISHED" for k in kids)
     cells = sorted((k.data.params["transfer.name"], k.data.params["transfer.method"]) for k in kids)
@@ -196,7 +199,18 @@ def test_table1_smoke_multirun_then_report(runner, tmp_path) -> None:
         # The whole smoke budget, unless the trial stopped at the target (stop_at_target).
         assert kid.data.metrics["transfer/num_timesteps"] == 300 or kid.data.metrics["transfer/reached"] == 1
     assert len({k.data.tags["opi.cache.transfer"] for k in kids}) == len(kids)
-    assert len({k.data.tags["opi.cache.partition"] for k in kids}) == 1  # one source, shared
+    # Each method runs the source stages it reads (pipeline.stages.TRANSFER_READS): options the
+    # partition (one source, shared), share-weights the collection, a baseline nothing.
+    by_method = defaultdict(list)
+    for kid in kids:
+        by_method[kid.data.params["transfer.method"]].append(kid)
+    assert len({k.data.tags["opi.cache.partition"] for k in by_method["options"]}) == 1
+    assert all("opi.cache.collect" in k.data.tags for k in by_method["share_weights"])
+    assert not any("opi.cache.partition" in k.data.tags for k in by_method["share_weights"])
+    assert not any(
+        t.startswith("opi.cache.") and t != "opi.cache.transfer" for k in by_method["baseline"] for t in k.data.tags
+    )
+    assert not any("collect/rewarded_transitions" in k.data.metrics for k in by_method["baseline"])
     options = [k for k in kids if k.data.params["transfer.method"] == "options"]
     assert all(k.data.metrics["transfer/option_episode_share"] > 0 for k in options)
 
@@ -331,7 +345,9 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
         ),
         _transfer_run("stack2_to_stack3", "options", 2, [1, 1], 20, True, collect=collected(None, 20)),
         # an older run: no greedy rate, no collection params or metrics
-        _transfer_run("stack3_to_stairs3", "baseline", 0, [0], 10, source="pucks_stack3"),
+        _transfer_run("stack3_to_stairs3", "share_weights", 0, [0], 10, source="pucks_stack3"),
+        # a baseline reads nothing of its source: it counts for no source
+        _transfer_run("stairs3_to_stack3", "baseline", 3, [0], 10, source="pucks_stairs3"),
     ]
     uri = make_store(tmp_path, "table1-smoke", runs)
     out = tmp_path / "out"
@@ -356,13 +372,12 @@ def test_report_writes_source_rates_and_learning_curves(tmp_path) -> None:
     md = (out / "table1.md").read_text()
     assert "| pucks_stack2 | 3 | 0.60 +- 0.28 (2/3) | 500 | 20 | 7.0 +- 4.2 (2/3) | 1/2 |" in md
     # Not bold: share_weights did not run, so nothing says options beat it.
-    assert "| 2 stack -> 3 stack | 3 | 20 +- 0 | - (0/1) | not run |" in md
+    assert "| 2 stack -> 3 stack | 3 | 20 +- 0 | - (0/2) | not run |" in md  # baselines: seeds 0 and 3
     pictures = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png"))
     # A baseline's curve is every pair's into its target (table1.trial_pairs).
     assert pictures == [
         "table1_curves.png",
         "table1_curves/component3_to_stack3.png",
-        "table1_curves/component3_to_stairs3.png",
         "table1_curves/stack2_to_stack3.png",
         "table1_curves/stack2_to_stairs3.png",
         "table1_curves/stack3_to_stairs3.png",
@@ -448,3 +463,21 @@ def test_share_weights_trials_do_not_depend_on_the_sources_partition() -> None:
     assert key("share_weights") == key("share_weights", "thresholds.ta=200", "thresholds.tc=0.5")
     assert key("options") != key("options", "thresholds.ta=200")
     assert key("share_weights") != key("share_weights", "seed=1")
+
+
+@pytest.mark.parametrize(
+    "method,extra,run,need",
+    [
+        ("options", (), {"collect", "partition", "plan", "transfer"}, {"collect", "partition", "plan"}),
+        ("share_weights", (), {"collect", "transfer"}, {"collect"}),
+        ("baseline", (), {"transfer"}, set()),
+        # A source-only job (no transfer stage) runs what it lists, whatever the method.
+        ("baseline", ("stages=[collect,partition]",), {"collect", "partition"}, {"collect", "partition"}),
+        # Options read the partition, so the dataset too: both must then come from the cache.
+        ("options", ("stages=[transfer]",), {"transfer"}, {"collect", "partition", "plan"}),
+    ],
+)
+def test_a_transfer_job_runs_the_source_stages_its_method_reads(method, extra, run, need) -> None:
+    from opi_runner.pipeline.stages import stage_plan
+
+    assert stage_plan(_table1_job("stack2_to_stack3", method, *extra)) == (run, need)

@@ -22,6 +22,7 @@ from opi_runner.pipeline.stages import (
     partition_metrics,
     partition_stage,
     plan_stage,
+    stage_plan,
     transfer_series,
     transfer_stage,
 )
@@ -85,7 +86,9 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
     cache = StageCache(cfg.cache_dir)
     out_dir = Path(output_dir) if output_dir else Path(cfg.cache_dir).parent / "last_run"
     summary: dict[str, float] = {}
-    stages = set(cfg.stages)
+    stages, need = stage_plan(cfg)
+    if skipped := sorted(set(cfg.stages) - stages):
+        log.info("transfer.method=%s reads no %s of its source: skipped", cfg.transfer.method, ", ".join(skipped))
     cache_tags: dict[str, str] = {}
 
     if "online" in stages:
@@ -95,12 +98,12 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
         tracker.log_metrics(summary)
         return summary
 
-    collected = collect_stage(cfg, cache, allowed="collect" in stages)
-    cache_tags["opi.cache.collect"] = collected.key
-    summary.update(collected.metrics)
-    if stages & {"partition", "plan", "transfer"}:
-        check_collected(cfg, collected.metrics)
-    if "collect" in stages:
+    collected = partitioned = planned = None
+    if "collect" in need:
+        collected = collect_stage(cfg, cache, allowed="collect" in stages)
+        cache_tags["opi.cache.collect"] = collected.key
+        summary.update(collected.metrics)
+    if collected is not None and "collect" in stages:
         series = collect_series(collected)
         for name in ("episode_reward", "episode_length"):
             if series.get(name):
@@ -109,8 +112,8 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
             if series.get(name) and series.get(f"{name}_step"):
                 tracker.log_series(f"collect/{name}", series[f"{name}_step"], series[name])
 
-    partitioned = planned = None
-    if stages & {"partition", "plan", "transfer"}:
+    if collected is not None and "partition" in need:
+        check_collected(cfg, collected.metrics)
         partitioned = partition_stage(cfg, cache, collected, allowed="partition" in stages)
         cache_tags["opi.cache.partition"] = partitioned.key
         env = make_env(cfg.env)
@@ -122,7 +125,7 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
             tracker.log_metrics(
                 {f"opi/{k}": float(v) for k, v in row.items() if k != "iteration" and isinstance(v, (int, float))}, step
             )
-    if stages & {"plan", "transfer"}:
+    if partitioned is not None and "plan" in need:
         planned = plan_stage(cfg, cache, partitioned)
         cache_tags["opi.cache.plan"] = planned.key
         summary.update(planned.metrics)

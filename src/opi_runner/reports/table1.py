@@ -383,12 +383,18 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     seeds OPI converged (the others stopped at the block cap), its ARI against the ground truth
     and the planning reward of its quotient MDP. Means are "mean +- std" over the seeds, "(k/n)"
     when only k of the n seeds logged the metric, "n/a" where none did. Every (source, seed)
-    counts once (its pairs and methods share one cached collection and partition); of runs that
-    disagree the latest counts."""
+    counts once (its pairs and methods share one cached collection and partition), with each
+    value from the latest of its runs that logged it: a share-weights run logs the source's
+    collection, not its partition. Baseline runs read nothing of the source (and log none of it)."""
     by_source: dict[str, dict[str, Run]] = defaultdict(dict)
-    for r in runs:
-        if "transfer/num_timesteps" in r.metrics and "env.name" in r.params:
-            by_source[r.params["env.name"]][r.params.get("seed", "?")] = r
+    for r in sorted(runs, key=lambda r: r.start_time):
+        if "transfer/num_timesteps" not in r.metrics or "env.name" not in r.params:
+            continue
+        if r.params.get("transfer.method") == "baseline":
+            continue
+        seeds, seed = by_source[r.params["env.name"]], r.params.get("seed", "?")
+        earlier = seeds.get(seed)
+        seeds[seed] = r if earlier is None else Run({**earlier.params, **r.params}, {**earlier.metrics, **r.metrics})
     rows = []
     for source in sorted(by_source):
         seeds = list(by_source[source].values())

@@ -19,6 +19,8 @@ from opi_runner.pipeline.stages.plan import load_quotient, plan_key, plan_stage
 from opi_runner.pipeline.stages.transfer import transfer_key, transfer_series, transfer_stage
 
 __all__ = [
+    "SOURCE_STAGES",
+    "TRANSFER_READS",
     "StageResult",
     "check_cached_inputs",
     "check_env",
@@ -37,19 +39,50 @@ __all__ = [
     "partition_stage",
     "plan_key",
     "plan_stage",
+    "stage_plan",
     "transfer_key",
     "transfer_series",
     "transfer_stage",
 ]
 
 
+#: The source stages each transfer method reads: options the source's partition (and its plan
+#: stage, whose planning reward the Table 1 report shows beside the trials), share-weights the
+#: source's DQN (its collection), a baseline nothing.
+TRANSFER_READS: dict[str, frozenset[str]] = {
+    "options": frozenset({"collect", "partition", "plan"}),
+    "share_weights": frozenset({"collect"}),
+    "baseline": frozenset(),
+}
+SOURCE_STAGES = frozenset({"collect", "partition", "plan"})
+
+
+def stage_plan(cfg: RunConfig) -> tuple[set[str], set[str]]:
+    """What the job computes and what it reads: ``(run, need)``.
+
+    ``run``: ``stages``, less the source stages that a transfer job's method does not read (a
+    baseline trial with the default stages runs its transfer alone). ``need``: the source stages
+    whose outputs the job reads, its listed ones and their inputs (plan reads the partition, the
+    partition the dataset) and what its transfer method reads; one not in ``run`` must be cached.
+    """
+    run = set(cfg.stages)
+    reads = TRANSFER_READS.get(cfg.transfer.method)
+    if "transfer" in run and reads is not None:
+        run -= SOURCE_STAGES - reads
+    need = (run & SOURCE_STAGES) | (reads if "transfer" in run and reads is not None else set())
+    if "plan" in need:
+        need.add("partition")
+    if "partition" in need:
+        need.add("collect")
+    return run, need
+
+
 def check_cached_inputs(cfg: RunConfig, cache: StageCache) -> None:
     """Before any compute: a stage left out of ``stages`` whose output a selected stage needs
     must already be cached (``online`` needs none)."""
-    stages = set(cfg.stages)
+    run, need = stage_plan(cfg)
     key = collect_key(cfg)
-    if stages & {"partition", "plan", "transfer"}:
-        require_cached("collect", cache, key, "collect" in stages)
-    key = partition_key(cfg, key)
-    if stages & {"plan", "transfer"}:
-        require_cached("partition", cache, key, "partition" in stages)
+    if "collect" in need:
+        require_cached("collect", cache, key, "collect" in run)
+    if "partition" in need:
+        require_cached("partition", cache, partition_key(cfg, key), "partition" in run)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import RunConfig
@@ -13,7 +14,7 @@ from opi_runner.pipeline.stages.partition import load_partition
 from opi_runner.progress import interactive as show_progress
 
 
-def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> str:
+def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str | None) -> str:
     """Cache key of the transfer stage: the pair, the method, the DQN, the seed and what the
     method reads of the source.
 
@@ -21,7 +22,8 @@ def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> st
     of one target task share its baseline trials, as the paper's Table 1 does (its baseline
     numbers repeat per target), and a Table 1 sweep trains 20 baselines, not 50. Share-weights
     reads the source's DQN only (its dataset), not its partition: new OPI thresholds for a
-    source leave its share-weights trials valid."""
+    source leave its share-weights trials valid. ``None`` for what the method does not read
+    (``pipeline.stages.TRANSFER_READS``)."""
     settings = {**config_dict(cfg.transfer), "target_env": env_dict(cfg.transfer.target_env)}
     if cfg.transfer.method == "baseline":
         for name in ("name", "source"):
@@ -31,15 +33,21 @@ def transfer_key(cfg: RunConfig, collected_key: str, partitioned_key: str) -> st
         return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
     # The collection's DQN settings, as these keys always held them (finished trials stay valid).
     spec = {"transfer": settings, "dqn": config_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
+    assert collected_key is not None  # share-weights and options read the source's collection
     if cfg.transfer.method == "share_weights":
         return stage_key("transfer", spec, {"collect": collected_key})
     spec["tc"] = cfg.thresholds.tc
+    assert partitioned_key is not None  # options read its partition
     return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
 
 
-def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, partitioned: StageResult) -> StageResult:
-    """Writes ``metrics.json`` (``transfer/steps_to_80pct`` and the rest) and the per-episode ``series.json``."""
-    key = transfer_key(cfg, collected.key, partitioned.key)
+def transfer_stage(
+    cfg: RunConfig, cache: StageCache, collected: StageResult | None, partitioned: StageResult | None
+) -> StageResult:
+    """Writes ``metrics.json`` (``transfer/steps_to_80pct`` and the rest) and the per-episode
+    ``series.json``. ``collected`` and ``partitioned``: the source's stages, None where the
+    method does not read them (``pipeline.stages.TRANSFER_READS``)."""
+    key = transfer_key(cfg, collected.key if collected else None, partitioned.key if partitioned else None)
     target = cfg.transfer.target_env
     assert target is not None  # preflight checks it
 
@@ -47,14 +55,13 @@ def transfer_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, pa
         from opi_runner.quotient import QuotientMDP
         from opi_runner.transfer import TransferSource, train_on_target
 
-        result = load_partition(partitioned)
-        source_dqn = collected.path / "dqn.zip"
-        source = TransferSource(
-            QuotientMDP.from_partition(result),
-            result.classifier,
-            cfg.thresholds.tc,
-            source_dqn if source_dqn.exists() else None,
-        )
+        reads: dict[str, Any] = {}
+        if partitioned is not None:
+            result = load_partition(partitioned)
+            reads.update(quotient=QuotientMDP.from_partition(result), classifier=result.classifier)
+        if collected is not None and (collected.path / "dqn.zip").exists():
+            reads["dqn_path"] = collected.path / "dqn.zip"
+        source = TransferSource(tc=cfg.thresholds.tc, **reads)
         dqn = dqn_config(cfg, cfg.transfer.steps)
         trained = train_on_target(
             cfg.transfer.settings(),
