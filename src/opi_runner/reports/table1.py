@@ -428,7 +428,8 @@ def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
     work on it, a stretch being runs each started within ``gap_hours`` of the end of the one
     before: the commit, the first start and last end, the wall hours between them, the trials
     and the hours their jobs ran (``job/seconds``: a trial re-logged from the stage cache takes
-    seconds). Oldest first."""
+    seconds). Oldest first, then (for several stretches) their total: the table's wall time.
+    Stretches of different commits may overlap (two sweeps at once); the total adds them up."""
     import time
 
     def stamp(ms: int) -> str:
@@ -444,12 +445,15 @@ def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
             current = last[commit] = []
             stretches.append(current)
         current.append(r)
-    rows = []
+    rows, wall, job_total = [], 0.0, 0.0
     for group in stretches:
         start, end = group[0].start_time, max(r.end_time for r in group)
         job = sum(r.metrics.get("job/seconds", 0.0) for r in group) / 3600
         commit = group[0].tags.get("git.commit", "unknown")[:7]
         rows.append([commit, stamp(start), stamp(end), f"{(end - start) / 3.6e6:.2f}", str(len(group)), f"{job:.2f}"])
+        wall, job_total = wall + (end - start) / 3.6e6, job_total + job
+    if len(rows) > 1:
+        rows.append(["total", "", "", f"{wall:.2f}", str(len(trials)), f"{job_total:.2f}"])
     return rows
 
 
