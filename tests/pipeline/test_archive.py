@@ -116,7 +116,7 @@ def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
 
     def run(commit: str, start: float, end: float, seconds: float) -> dict:
         spec = _trial("options", 1000, int(start * 4), start_time=int(start * hour))  # a seed each
-        spec.update(end_time=int(end * hour), tags={"git.commit": commit + "0" * 33})
+        spec.update(end_time=int(end * hour), tags={"git.commit": commit + "0" * 33, "opi.cpu": "X (avx512f)"})
         spec["metrics"]["job/seconds"] = seconds
         return spec
 
@@ -131,12 +131,22 @@ def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
     spans = list(csv.reader(open(out / "table1_runs.csv")))
     assert spans == [
         table1.RUNS_HEADER,
-        ["aaaaaaa", "1970-01-05 04:00", "1970-01-05 05:00", "1.00", "2", "1.25"],
-        ["bbbbbbb", "1970-01-05 05:00", "1970-01-05 05:30", "0.50", "1", "0.50"],
-        ["aaaaaaa", "1970-01-05 07:00", "1970-01-05 07:30", "0.50", "1", "0.50"],
-        ["total", "", "", "2.00", "4", "2.25"],
+        ["aaaaaaa", "X (avx512f)", "1970-01-05 04:00", "1970-01-05 05:00", "1.00", "2", "1.25"],
+        ["bbbbbbb", "X (avx512f)", "1970-01-05 05:00", "1970-01-05 05:30", "0.50", "1", "0.50"],
+        ["aaaaaaa", "X (avx512f)", "1970-01-05 07:00", "1970-01-05 07:30", "0.50", "1", "0.50"],
+        ["total", "", "", "", "2.00", "4", "2.25"],
     ]
-    assert "| aaaaaaa | 1970-01-05 04:00 | 1970-01-05 05:00 | 1.00 | 2 | 1.25 |" in (out / "table1.md").read_text()
+    md = (out / "table1.md").read_text()
+    assert "| aaaaaaa | X (avx512f) | 1970-01-05 04:00 | 1970-01-05 05:00 | 1.00 | 2 | 1.25 |" in md
+
+
+def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() -> None:
+    from opi_runner.pipeline.tracking import cpu_tag
+
+    info = "processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu avx2 avx512f amx_tile\n\nprocessor\t: 1\n"
+    assert cpu_tag(info) == {"opi.cpu": "Some CPU (avx512f, amx_tile)"}
+    assert cpu_tag("model name : Other\nflags : fpu avx2\n") == {"opi.cpu": "Other (no avx512f/amx_tile)"}
+    assert cpu_tag()["opi.cpu"] != "unknown"  # this machine's /proc/cpuinfo
 
 
 COMMITTED = {"table1-small": ("table1.csv", "table1_sources.csv", "table1_runs.csv")}

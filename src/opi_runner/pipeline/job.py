@@ -112,6 +112,7 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         "opi.classifier": run_cfg.classifier.name,
         "opi.scale": run_cfg.scale.name,
         **tracking.git_state(project_root()),
+        **tracking.cpu_tag(),
     }
     started = time.time()
     with tracking.mlflow_job_run(t.uri, experiment_id, runtime["name"], tags, parent) as tracker:

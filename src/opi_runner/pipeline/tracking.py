@@ -104,6 +104,27 @@ def config_hash(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+#: CPU features that change torch's kernels (and so the float rounding of a DQN's learning).
+KERNEL_FLAGS = ("avx512f", "amx_tile")
+
+
+def cpu_tag(cpuinfo: str | None = None) -> dict[str, str]:
+    """``opi.cpu``: the CPU model and which of :data:`KERNEL_FLAGS` it has (``/proc/cpuinfo``).
+
+    Same config and seed give the same trial on one kind of CPU; torch takes other kernel paths
+    with AVX-512 or AMX, and a DQN's learning drifts apart from the rounding on. The tag says
+    which kind ran a run ("unknown" where ``/proc/cpuinfo`` cannot be read)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return {"opi.cpu": "unknown"}
+    fields = dict((k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in cpuinfo.splitlines()) if v)
+    flags = set(fields.get("flags", "").split())
+    have = [f for f in KERNEL_FLAGS if f in flags] or ["no " + "/".join(KERNEL_FLAGS)]
+    return {"opi.cpu": f"{fields.get('model name', 'unknown')} ({', '.join(have)})"}
+
+
 def git_state(root: Path) -> dict[str, str]:
     """The commit and dirty flag of the project checkout ("unknown" outside a git repo)."""
     try:

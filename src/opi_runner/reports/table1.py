@@ -420,12 +420,12 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     return rows
 
 
-RUNS_HEADER = ["commit", "from (UTC)", "to (UTC)", "wall hours", "trials", "job hours"]
+RUNS_HEADER = ["commit", "cpu", "from (UTC)", "to (UTC)", "wall hours", "trials", "job hours"]
 
 
 def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
     """Where the table's trials come from: one row per commit (``git.commit``) and stretch of
-    work on it, a stretch being runs each started within ``gap_hours`` of the end of the one
+    work on it, with the CPUs that ran it (``opi.cpu``: a trial is reproducible on its kind), a stretch being runs each started within ``gap_hours`` of the end of the one
     before: the commit, the first start and last end, the wall hours between them, the trials
     and the hours their jobs ran (``job/seconds``: a trial re-logged from the stage cache takes
     seconds). Oldest first, then (for several stretches) their total: the table's wall time.
@@ -450,10 +450,12 @@ def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
         start, end = group[0].start_time, max(r.end_time for r in group)
         job = sum(r.metrics.get("job/seconds", 0.0) for r in group) / 3600
         commit = group[0].tags.get("git.commit", "unknown")[:7]
-        rows.append([commit, stamp(start), stamp(end), f"{(end - start) / 3.6e6:.2f}", str(len(group)), f"{job:.2f}"])
+        cpu = " / ".join(sorted({r.tags.get("opi.cpu", "unknown") for r in group}))
+        hours = f"{(end - start) / 3.6e6:.2f}"
+        rows.append([commit, cpu, stamp(start), stamp(end), hours, str(len(group)), f"{job:.2f}"])
         wall, job_total = wall + (end - start) / 3.6e6, job_total + job
     if len(rows) > 1:
-        rows.append(["total", "", "", f"{wall:.2f}", str(len(trials)), f"{job_total:.2f}"])
+        rows.append(["total", "", "", "", f"{wall:.2f}", str(len(trials)), f"{job_total:.2f}"])
     return rows
 
 
