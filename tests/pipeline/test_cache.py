@@ -1,8 +1,10 @@
 """The stage cache: reuse of classifier fits across jobs (CachedFitClassifier), the integrity of
-entries (never use a damaged one) and the removal of killed writers' temporary directories."""
+entries (never use a damaged one), the removal of killed writers' temporary directories, and one
+writer per key (a job waits for the entry another live job computes)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -10,6 +12,7 @@ import os
 import pickle
 import shutil
 import signal
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -173,10 +176,10 @@ def test_a_damaged_entry_another_job_replaced_first_is_used(tmp_path) -> None:
     path, _ = cache.get_or_compute("plan-0", write_entry)
     edit_metrics(path)
 
-    def compute(out: Path) -> None:  # meanwhile another job publishes an intact entry
+    def compute(out: Path) -> None:  # meanwhile a job that did not see our claim publishes an intact entry
         write_entry(out)
         shutil.rmtree(path)
-        StageCache(tmp_path).get_or_compute("plan-0", write_entry)
+        StageCache(tmp_path)._compute("plan-0", write_entry)
 
     assert cache.get_or_compute("plan-0", compute) == (path, False)
     assert cache.has("plan-0") and read_entry(path)[0] == {"plan/mean_episode_reward": 98.6}
@@ -259,7 +262,8 @@ def test_temporary_directories_of_dead_writers_are_removed(tmp_path, monkeypatch
     # Three hours later, with a 4-hour limit: a live writer's directory stays whatever its age.
     monkeypatch.setattr(cache_module, "time", SimpleNamespace(time=lambda: now + 3 * 3600))
     removed = cache.remove_stale_temp_dirs(max_age_minutes=4 * 60)
-    assert sorted(removed) == sorted([dead, reused, remote_old, legacy_old])
+    claim = tmp_path / ".lock-partition-0"  # the killed writer's claim on its key
+    assert sorted(removed) == sorted([claim, dead, reused, remote_old, legacy_old])
     left = {p.name for p in tmp_path.iterdir()}
     assert left == {live.name, remote_new.name, legacy_new.name, "plan-6"}
     assert cache.has("plan-6")
@@ -291,3 +295,93 @@ def test_a_file_changed_just_before_hashing_is_hashed_every_time(tmp_path, monke
     cache.get_or_compute("plan-0", write_entry)
     assert cache.has("plan-0")
     assert cache_module._DIGESTS == {}  # written a moment ago: nothing remembered
+
+
+def _slow_writer(root: Path, started: Path, fail: bool) -> None:
+    def compute(out: Path) -> None:
+        started.touch()
+        time.sleep(1.5)
+        if fail:
+            raise RuntimeError("the writer fails")
+        write_entry(out)
+
+    with contextlib.suppress(RuntimeError):
+        StageCache(root).get_or_compute("collect-0", compute)
+
+
+def _start_slow_writer(root: Path, fail: bool = False) -> multiprocessing.Process:
+    started = root / "started"
+    writer = multiprocessing.get_context("fork").Process(target=_slow_writer, args=(root / "cache", started, fail))
+    writer.start()
+    deadline = time.monotonic() + 30
+    while not started.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert started.exists(), "the writer never began computing"
+    return writer
+
+
+@pytest.fixture
+def quick_polls(monkeypatch):
+    monkeypatch.setattr(cache_module, "WAIT_POLL_SECONDS", 0.05)
+
+
+def test_a_job_waits_for_the_entry_another_live_job_computes(tmp_path, quick_polls, caplog) -> None:
+    writer = _start_slow_writer(tmp_path)
+    computed: list[Path] = []
+    with caplog.at_level(logging.INFO, logger=cache_module.__name__):
+        path, cached = StageCache(tmp_path / "cache").get_or_compute("collect-0", computed.append)
+    writer.join(30)
+    assert writer.exitcode == 0
+    assert cached and computed == []  # the other job's entry, not a second computation
+    assert StageCache(tmp_path / "cache").has("collect-0") and (path / "metrics.json").is_file()
+    assert "waiting for collect-0: another job computes it (pid" in caplog.text
+    assert not list((tmp_path / "cache").glob(".lock-*"))  # the writer released its claim
+
+
+def test_a_waiting_job_computes_the_key_when_its_writer_fails(tmp_path, quick_polls, caplog) -> None:
+    writer = _start_slow_writer(tmp_path, fail=True)
+    with caplog.at_level(logging.INFO, logger=cache_module.__name__):
+        path, cached = StageCache(tmp_path / "cache").get_or_compute("collect-0", write_entry)
+    writer.join(30)
+    assert not cached and (path / "metrics.json").is_file()
+    assert "computing collect-0 after waiting" in caplog.text
+
+
+def test_the_claim_of_a_killed_writer_is_taken_over_at_once(tmp_path, caplog) -> None:
+    writer = multiprocessing.get_context("fork").Process(target=_killed_writer, args=(tmp_path,))
+    writer.start()
+    writer.join(30)
+    assert (tmp_path / ".lock-partition-0").is_file()
+    start = time.monotonic()
+    _, cached = StageCache(tmp_path).get_or_compute("partition-0", write_entry)
+    assert not cached and time.monotonic() - start < 5
+    assert f"writer that is gone (pid {writer.pid} on" in caplog.text
+
+
+def _publish(cache: StageCache, key: str) -> None:
+    """An entry as another host's job publishes it: computed elsewhere, renamed into place."""
+    tmp = cache.root / f".tmp-{key}.1@elsewhere.0123abcd"
+    tmp.mkdir()
+    write_entry(tmp)
+    cache_module.write_manifest(tmp, key)
+    os.rename(tmp, cache.path(key))
+
+
+def test_another_hosts_claim_is_waited_for_while_fresh_and_taken_over_once_stale(tmp_path, quick_polls) -> None:
+    cache = StageCache(tmp_path)
+    fresh = tmp_path / ".lock-plan-0"
+    fresh.write_text(json.dumps({"pid": 1, "host": "elsewhere", "since": time.time()}))
+    publisher = threading.Timer(0.5, _publish, args=(cache, "plan-0"))
+    publisher.start()
+    computed: list[Path] = []
+    _, cached = cache.get_or_compute("plan-0", computed.append)
+    publisher.join()
+    assert cached and computed == []
+    assert fresh.exists()  # the other host's claim: only its owner removes it
+
+    stale = tmp_path / ".lock-plan-1"
+    stale.write_text(json.dumps({"pid": 1, "host": "elsewhere", "since": 0.0}))
+    old = time.time() - cache_module.STALE_SECONDS - 60
+    os.utime(stale, (old, old))  # no refresh for longer than a live writer's heartbeat allows
+    _, cached = cache.get_or_compute("plan-1", write_entry)
+    assert not cached and not stale.exists()

@@ -4,7 +4,10 @@ repeated command recomputes nothing.
 
 Writes are atomic (compute into a private temporary directory, then rename), so parallel
 jobs that need the same output never read a half-written one, and a failing job leaves
-nothing behind. Each entry carries a manifest (``MANIFEST.json``: size and sha256 of every
+nothing behind. One job computes a key at a time: it holds a claim (``.lock-<key>``, its pid
+and host, kept fresh while it computes) and a job that needs the same key waits for its entry
+instead of computing it again, as the Table 1 trials of one source would on a cluster. A claim
+whose writer died is taken over; the claim only saves work, the rename keeps entries whole. Each entry carries a manifest (``MANIFEST.json``: size and sha256 of every
 file, written last, inside the renamed directory); an entry whose files do not match it (an
 edited ``metrics.json``, a truncated ``partition.pkl``, a missing or extra file, no manifest)
 is never used: it is recomputed with a warning naming the file.
@@ -12,6 +15,7 @@ is never used: it is recomputed with a warning naming the file.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -21,17 +25,21 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from opi_runner import __version__
+from opi_runner.pipeline.liveness import HEARTBEAT_SECONDS, STALE_SECONDS, heartbeat
 
 log = logging.getLogger(__name__)
 MANIFEST = "MANIFEST.json"
 _MANIFEST_FORMAT = 1
 _TMP = ".tmp-"
 # .tmp-<what>.<pid>@<host>.<token>; older versions wrote .tmp-<key>-<token> (writer unknown).
+_LOCK = ".lock-"
+#: Seconds between two looks of a job that waits for another job's entry.
+WAIT_POLL_SECONDS = 2.0
 _TMP_NAME = re.compile(r"^\.tmp-(?P<what>.+)\.(?P<pid>\d+)@(?P<host>[A-Za-z0-9_-]+)\.(?P<token>[0-9a-f]{8})$")
 
 
@@ -147,6 +155,36 @@ def _process_alive(pid: int, since: float) -> bool:
         return True  # no /proc: trust the pid
 
 
+def _read_claim(lock: Path) -> dict[str, Any] | None:
+    """The writer recorded in a claim file, or None (gone, being written, or unreadable)."""
+    try:
+        owner = json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return None
+    return owner if isinstance(owner, dict) else None
+
+
+def _claim_stale(lock: Path, owner: dict[str, Any] | None) -> bool:
+    """Whether a claim's writer is gone: a dead (or reused) pid on this host, or, for another
+    host or an unreadable claim, no refresh for ``STALE_SECONDS``."""
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except OSError:
+        return False  # just released: look again
+    if owner is not None and owner.get("host") == _host():
+        try:
+            return not _process_alive(int(owner["pid"]), since=float(owner["since"]))
+        except (KeyError, TypeError, ValueError):
+            pass
+    return age > STALE_SECONDS
+
+
+def _describe(owner: dict[str, Any] | None) -> str:
+    if owner is None:
+        return "writer unknown"
+    return f"pid {owner.get('pid')} on {owner.get('host')}"
+
+
 class StageCache:
     """Directories of finished stage outputs under ``root``, each verified against its manifest."""
 
@@ -177,11 +215,23 @@ class StageCache:
 
     def get_or_compute(self, key: str, compute: Callable[[Path], None]) -> tuple[Path, bool]:
         """Return (directory, True) for an intact cached key, else run ``compute(tmpdir)`` and
-        publish its output (replacing a damaged entry)."""
+        publish its output (replacing a damaged entry).
+
+        While another live job computes the same key, wait for its entry and return it as a hit;
+        if that job fails or dies, compute it here.
+        """
         final = self.path(key)
         if self.has(key):
             log.info("cache hit %s", key)
             return final, True
+        with self._claim(key) as claimed:
+            if not claimed:
+                return final, True
+            return self._compute(key, compute), False
+
+    def _compute(self, key: str, compute: Callable[[Path], None]) -> Path:
+        """Run ``compute`` into a temporary directory and publish it as the entry of ``key``."""
+        final = self.path(key)
         if final.exists():
             log.warning("recomputing stage cache entry %s", key)
         tmp = self._temp_dir(key)
@@ -200,10 +250,68 @@ class StageCache:
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
-        return final, False
+        return final
+
+    def _lock_path(self, key: str) -> Path:
+        return self.root / f"{_LOCK}{key}"
+
+    @contextlib.contextmanager
+    def _claim(self, key: str) -> Iterator[bool]:
+        """Hold the claim to compute ``key`` (yields True), kept fresh while held and removed
+        after; or yield False once the entry another job computed is published."""
+        lock = self._lock_path(key)
+        mine = self._acquire(key, lock)
+        if mine is None:
+            yield False
+            return
+        try:
+            with heartbeat(lambda: os.utime(lock), every=HEARTBEAT_SECONDS):
+                yield True
+        finally:
+            if _read_claim(lock) == mine:  # not a claim that replaced ours while we were stopped
+                lock.unlink(missing_ok=True)
+
+    def _acquire(self, key: str, lock: Path) -> dict[str, Any] | None:
+        """Take the claim on ``key``, waiting while a live writer holds it; None once that
+        writer's entry is published."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        waiting_since: float | None = None
+        while True:
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                owner = _read_claim(lock)
+                if self.has(key):
+                    log.info("cache hit %s (computed by another job meanwhile)", key)
+                    return None
+                if _claim_stale(lock, owner):
+                    log.warning("the claim on %s of a writer that is gone (%s) is taken over", key, _describe(owner))
+                    lock.unlink(missing_ok=True)
+                elif waiting_since is None:
+                    waiting_since = time.monotonic()
+                    log.info("waiting for %s: another job computes it (%s)", key, _describe(owner))
+                else:
+                    time.sleep(WAIT_POLL_SECONDS)
+                continue
+            mine = {"pid": os.getpid(), "host": _host(), "since": time.time()}
+            with os.fdopen(fd, "w") as fh:
+                json.dump(mine, fh)
+            if waiting_since is None:
+                return mine
+            if self.has(key):  # its writer published, then let go
+                lock.unlink(missing_ok=True)
+                log.info("cache hit %s (computed by another job meanwhile)", key)
+                return None
+            log.info(
+                "computing %s after waiting %.0f s: its other writer ended without it",
+                key,
+                time.monotonic() - waiting_since,
+            )
+            return mine
 
     def remove_stale_temp_dirs(self, max_age_minutes: float = 24 * 60) -> list[Path]:
-        """Remove the ``.tmp-*`` directories of writers that died (a killed job); return them.
+        """Remove the ``.tmp-*`` directories and ``.lock-*`` claims of writers that died (a
+        killed job); return them.
 
         A directory written on this host is stale when its writer process is gone; one written
         on another host, or by an older version (writer unknown), when nothing in it changed
@@ -217,6 +325,11 @@ class StageCache:
         if not self.root.is_dir():
             return []
         host, now, removed = _host(), time.time(), []
+        for lock in sorted(self.root.glob(f"{_LOCK}*")):
+            if _claim_stale(lock, _read_claim(lock)):
+                lock.unlink(missing_ok=True)
+                log.info("removed the stale claim %s", lock)
+                removed.append(lock)
         for tmp in sorted(self.root.glob(f"{_TMP}*")):
             try:  # the last change; its writer was alive then
                 changed = max([tmp.lstat().st_mtime, *(p.lstat().st_mtime for p in tmp.rglob("*"))])
