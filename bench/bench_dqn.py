@@ -55,11 +55,54 @@ SCALES: dict[str, tuple[dict, dict]] = {
 }
 
 
+def update_gflop(layers, image_size: int, batch: int = 32) -> float:
+    """Convolution GFLOP of one DQN update: online forward, its backward (weights and, but for
+    the first layer, inputs: twice the forward) and the target network's forward."""
+    size, channels, forward, first = image_size, 1, 0.0, 0.0
+    for filters, kernel, stride in layers:
+        size = -(-size // stride)
+        macs = size * size * filters * channels * kernel * kernel
+        first = first or macs
+        forward += macs
+        channels = filters
+    return 2 * batch * (forward + 2 * forward - first + forward) / 1e9
+
+
+def gemm_gflops(device: str = "cpu", n: int = 2048, repeats: int = 5) -> float:
+    """fp32 GFLOP/s of an ``n x n`` matrix product on one thread: the compute ceiling."""
+    import torch as th
+
+    th.set_num_threads(1)
+    a, b = th.randn(n, n, device=device), th.randn(n, n, device=device)
+    sync = th.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    a @ b
+    sync()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    sync()
+    return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
 def _timed(fn) -> tuple[float, float]:
     """(wall seconds, process CPU seconds) of ``fn()``."""
     wall, cpu = time.perf_counter(), time.process_time()
     fn()
     return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
+    """The Q-network's layers and the image side of a scale."""
+    from omegaconf import OmegaConf
+
+    from opi_runner.dqn import DQNConfig
+
+    env_kwargs, network = SCALES[name]
+    if network.get("conv_layers") == "small":
+        layers = OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers
+        network = {"conv_layers": [list(layer) for layer in layers]}
+    config = DQNConfig(total_steps=100, learning_starts=60, **network)
+    return config.network_layers(), env_kwargs["num_cells"] * env_kwargs["cell_size"]
 
 
 def worker(name: str, updates: int, steps: int, device: str = "cpu") -> dict[str, float]:
@@ -163,6 +206,11 @@ def main() -> None:
                     f"{name:<18} {kind:<9} {m['update_ms']:>9.2f} {m['update_cpu_ms']:>7.2f} "
                     f"{1e3 / m['update_ms']:>9.1f} {m['step_ms']:>8.2f} {m['step_cpu_ms']:>7.2f} {1e3 / m['step_ms']:>8.1f}"
                 )
+            gflop = update_gflop(*_layers_and_size(name))
+            print(
+                f"{name:<18} {'GFLOP/s':<9} of the update's {gflop:.2f} GFLOP of convolutions: "
+                + ", ".join(f"{kind} {gflop / (m['update_ms'] / 1e3):.0f}" for kind, m in medians.items())
+            )
             if "baseline" not in medians:
                 continue
             old, new = medians["baseline"], medians["current"]
@@ -173,6 +221,7 @@ def main() -> None:
             )
     load_after = os.getloadavg()
     print("update: DQN.train on a batch of 32; step: DQN.learn, act + env step + one update; medians over rounds.")
+    print(f"compute ceiling: a 2048^2 fp32 matrix product on one thread runs at {gemm_gflops(args.device):.0f} GFLOP/s")
     print(f"load average at the end {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
 
 

@@ -125,3 +125,21 @@ def test_first_200_losses_match_the_reference_update(monkeypatch):
     np.testing.assert_array_equal(store.actions, ref_store.actions)
     np.testing.assert_allclose(metrics["loss"], ref_metrics["loss"], rtol=1e-5, atol=1e-8)
     assert not np.allclose(metrics["loss"][:20], metrics["loss"][-20:])  # the losses do move
+
+
+def test_the_benchmarks_flop_count_is_the_networks():
+    """bench/bench_dqn.py reports GFLOP/s from this count: 0.79 GFLOP per slim update, 8.8 at paper scale."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "bench_dqn.py"
+    spec = importlib.util.spec_from_file_location("bench_dqn", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    layers, size = bench._layers_and_size("56x56 slim net")
+    assert layers == SLIM and size == 56
+    assert bench.update_gflop(layers, size) == pytest.approx(0.787, abs=1e-3)
+    # By hand for one layer: 14x14 outputs x 16 filters x 8x8 kernel, 32 samples, forward and target
+    # forward plus the weight gradient (no input gradient for the first layer).
+    assert bench.update_gflop(((16, 8, 4),), 56) == pytest.approx(2 * 32 * 14 * 14 * 16 * 64 * 3 / 1e9)
+    assert bench.update_gflop(*bench._layers_and_size("112x112 paper net")) == pytest.approx(8.84, abs=0.01)
