@@ -66,10 +66,11 @@ def stage_plan(cfg: RunConfig) -> tuple[set[str], set[str]]:
     partition the dataset) and what its transfer method reads; one not in ``run`` must be cached.
     """
     run = set(cfg.stages)
-    reads = TRANSFER_READS.get(cfg.transfer.method)
-    if "transfer" in run and reads is not None:
+    # A transfer job reads its method's source stages; any other job, what it lists.
+    reads = TRANSFER_READS.get(cfg.transfer.method) if "transfer" in run else None
+    if reads is not None:
         run -= SOURCE_STAGES - reads
-    need = (run & SOURCE_STAGES) | (reads if "transfer" in run and reads is not None else set())
+    need = (run & SOURCE_STAGES) | (reads or set())
     if "plan" in need:
         need.add("partition")
     if "partition" in need:
