@@ -1,6 +1,7 @@
 """DQN update and step throughput, this tree against a baseline commit in the same run (SPEC 8).
 
 Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D]``
+or ``python bench/bench_dqn.py --profile [--only NAME] [--updates N]`` (where an update's time goes, per op).
 
 For each scale and each of ``--rounds`` rounds, a fresh subprocess per implementation (the
 baseline commit's ``src/``, extracted with ``git archive``, then this tree's), alternating, so
@@ -133,6 +134,34 @@ def worker(name: str, updates: int, steps: int, device: str = "cpu") -> dict[str
     }
 
 
+def profile(name: str, updates: int, top: int = 15) -> None:
+    """Where an update's time goes: torch.profiler's ops of ``updates`` updates, by self CPU time."""
+    import torch as th
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    from opi_runner.dqn import DQNConfig, collect_with_dqn
+
+    th.set_num_threads(1)
+    env_kwargs, network = SCALES[name]
+    layers, _ = _layers_and_size(name)
+    config = DQNConfig(
+        total_steps=100, learning_starts=60, optimizer="adam", conv_layers=[list(layer) for layer in layers]
+    )
+    _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device="cpu")
+    model.train(gradient_steps=5, batch_size=32)
+    start = time.perf_counter()
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.train(gradient_steps=updates, batch_size=32)
+    wall_ms = 1e3 * (time.perf_counter() - start) / updates
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    print(f"{name}: {wall_ms:.2f} ms per update under the profiler; ops by self CPU time per update:")
+    for event in events[:top]:
+        print(
+            f"  {event.key:<40} {event.self_cpu_time_total / 1e3 / updates:>7.2f} ms  {event.count / updates:>5.1f} calls"
+        )
+
+
 def extract_baseline(rev: str, into: Path) -> Path:
     """``src/`` of commit ``rev`` under ``into``; returns the ``src`` folder."""
     archive = subprocess.run(["git", "archive", rev, "src"], cwd=ROOT, capture_output=True, check=True).stdout
@@ -171,8 +200,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60, help="env steps (one update each) timed per subprocess")
     parser.add_argument("--only", default="slim", help="scales whose name contains this text ('' for all)")
     parser.add_argument("--device", default="cpu", help="torch device of the networks, e.g. cuda (default %(default)s)")
+    parser.add_argument(
+        "--profile", action="store_true", help="this tree's update per op (torch.profiler), no timing rounds"
+    )
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.profile:
+        for name in [name for name in SCALES if args.only in name]:
+            profile(name, args.updates)
+        return
     if args.worker:
         print(json.dumps(worker(args.worker, args.updates, args.steps, args.device)))
         return
