@@ -7,8 +7,9 @@ jobs that need the same output never read a half-written one, and a failing job 
 nothing behind. One job computes a key at a time: it holds a claim (``.lock-<key>``, its pid
 and host, kept fresh while it computes) and a job that needs the same key waits for its entry
 instead of computing it again, as the Table 1 trials of one source would on a cluster. A claim
-whose writer died is taken over; the claim only saves work, the rename keeps entries whole. Each entry carries a manifest (``MANIFEST.json``: size and sha256 of every
-file, written last, inside the renamed directory); an entry whose files do not match it (an
+whose writer died is taken over; the claim only saves work, the rename keeps entries whole.
+Each entry carries a manifest (``MANIFEST.json``: size and sha256 of every file, written last,
+inside the renamed directory); an entry whose files do not match it (an
 edited ``metrics.json``, a truncated ``partition.pkl``, a missing or extra file, no manifest)
 is never used: it is recomputed with a warning naming the file.
 """
@@ -37,10 +38,11 @@ MANIFEST = "MANIFEST.json"
 _MANIFEST_FORMAT = 1
 _TMP = ".tmp-"
 # .tmp-<what>.<pid>@<host>.<token>; older versions wrote .tmp-<key>-<token> (writer unknown).
+_TMP_NAME = re.compile(r"^\.tmp-(?P<what>.+)\.(?P<pid>\d+)@(?P<host>[A-Za-z0-9_-]+)\.(?P<token>[0-9a-f]{8})$")
+# A job's claim on the key it computes: .lock-<key>, holding {"pid", "host", "since"}.
 _LOCK = ".lock-"
 #: Seconds between two looks of a job that waits for another job's entry.
 WAIT_POLL_SECONDS = 2.0
-_TMP_NAME = re.compile(r"^\.tmp-(?P<what>.+)\.(?P<pid>\d+)@(?P<host>[A-Za-z0-9_-]+)\.(?P<token>[0-9a-f]{8})$")
 
 
 def stage_key(stage: str, config: Mapping[str, Any], inputs: Mapping[str, str] | None = None) -> str:
