@@ -92,16 +92,22 @@ def _timed(fn) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
-    """The Q-network's layers and the image side of a scale."""
+def scale_settings(name: str) -> tuple[dict, dict]:
+    """A scale's env kwargs and DQNConfig overrides, the slim layers read from the config file."""
     from omegaconf import OmegaConf
-
-    from opi_runner.dqn import DQNConfig
 
     env_kwargs, network = SCALES[name]
     if network.get("conv_layers") == "small":
         layers = OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers
-        network = {"conv_layers": [list(layer) for layer in layers]}
+        network = {"conv_layers": tuple(tuple(layer) for layer in layers)}
+    return env_kwargs, network
+
+
+def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
+    """The Q-network's layers and the image side of a scale."""
+    from opi_runner.dqn import DQNConfig
+
+    env_kwargs, network = scale_settings(name)
     config = DQNConfig(total_steps=100, learning_starts=60, **network)
     return config.network_layers(), env_kwargs["num_cells"] * env_kwargs["cell_size"]
 
@@ -109,15 +115,11 @@ def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
 def worker(name: str, updates: int, steps: int, device: str = "cpu") -> dict[str, float]:
     """One measurement with whatever ``opi_runner`` is importable; milliseconds per update/step."""
     import torch as th
-    from omegaconf import OmegaConf
 
     from opi_runner.dqn import DQNConfig, collect_with_dqn
 
     th.set_num_threads(1)
-    env_kwargs, network = SCALES[name]
-    if network.get("conv_layers") == "small":
-        layers = OmegaConf.load(SMALL_SCALE).collect.dqn.conv_layers
-        network = {"conv_layers": tuple(tuple(layer) for layer in layers)}
+    env_kwargs, network = scale_settings(name)
     config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam", **network)
     _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device=device)
     # GPU kernels run asynchronously: a timing ends when the device is done.
@@ -143,11 +145,8 @@ def profile(name: str, updates: int, top: int = 15) -> None:
     from opi_runner.dqn import DQNConfig, collect_with_dqn
 
     th.set_num_threads(1)
-    env_kwargs, network = SCALES[name]
-    layers, _ = _layers_and_size(name)
-    config = DQNConfig(
-        total_steps=100, learning_starts=60, optimizer="adam", conv_layers=[list(layer) for layer in layers]
-    )
+    env_kwargs, network = scale_settings(name)
+    config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam", **network)
     _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device="cpu")
     model.train(gradient_steps=5, batch_size=32)
     start = time.perf_counter()
