@@ -149,7 +149,9 @@ def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() 
     assert cpu_tag()["opi.cpu"] != "unknown"  # this machine's /proc/cpuinfo
 
 
-COMMITTED = {"table1-small": ("table1.csv", "table1_sources.csv", "table1_runs.csv")}
+COMMITTED = {
+    "table1-small": ("table1.md", "table1.csv", "table1_significance.csv", "table1_sources.csv", "table1_runs.csv")
+}
 
 
 @pytest.mark.parametrize("experiment", sorted(COMMITTED))

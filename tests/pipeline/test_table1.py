@@ -14,7 +14,7 @@ from fake_store import make_store
 
 from opi_runner.reports import table1
 from opi_runner.reports.store import finished_runs
-from opi_runner.reports.table1 import Cell, beats, collect_cells, write_tables
+from opi_runner.reports.table1 import Cell, beats, collect_cells, logrank_p, welch_p, write_tables
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,6 +29,30 @@ def test_beats_uses_welch_and_never_reached_baselines() -> None:
     assert not beats(Cell([1000, 1100, 900, 1050, math.nan]), slow)  # options failed one trial
     assert beats(fast, Cell([5000, 5200, 4800, math.nan, math.nan]))  # a censored baseline
     assert not beats(fast, Cell([]))  # a baseline that did not run is not beaten
+
+
+def test_the_log_rank_test_counts_the_trials_that_missed_the_target() -> None:
+    """Welch's test over the trials that reached the target cannot see three baseline misses;
+    the log-rank test counts each as slower than the steps it ran, so the budget matters."""
+    options = Cell([8000, 10000, 12000, 9000, 15000], [8000, 10000, 12000, 9000, 15000])
+    baseline = Cell([14000, 19000, math.nan, math.nan, math.nan], [14000, 19000, 20000, 20000, 20000])
+    assert welch_p(options, baseline) > 0.1
+    assert logrank_p(options, baseline) < 0.05
+    # The same misses after only 9 000 steps say less: they might have reached it at 9 001.
+    cut_short = Cell(baseline.steps, [14000, 19000, 9000, 9000, 9000])
+    assert logrank_p(options, cut_short) > logrank_p(options, baseline)
+    assert logrank_p(options, Cell(baseline.steps)) is None  # runs that do not say how long they ran
+    never = Cell([math.nan] * 2, [20000, 20000])
+    assert logrank_p(never, never) is None and welch_p(options, never) is None
+
+
+def test_the_median_counts_the_misses_as_censored() -> None:
+    assert Cell([3000, 1000, 2000, math.nan, math.nan], [3000, 1000, 2000, 20000, 20000]).median_text() == "3000"
+    assert (
+        Cell([1000, 2000, math.nan, math.nan, math.nan], [1000, 2000, 20000, 20000, 20000]).median_text() == "> 20000"
+    )
+    assert Cell([math.nan], [20000]).median_text() == "> 20000"
+    assert Cell([1000, 2000]).median_text() == "n/a"  # no steps run: cannot censor
 
 
 def test_report_shape_and_marks(tmp_path) -> None:
@@ -103,6 +127,27 @@ def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
         "not run",
     )
     assert rows["stairs 3 -> 3 stack"]["Share weights (ours)"] == "4000 +- 0"
+
+
+def test_report_writes_the_significance_of_each_pair_whose_options_ran(tmp_path) -> None:
+    runs = [_trial("options", 1000 + 100 * seed, seed=seed) for seed in range(3)]
+    runs += [_trial("baseline", math.nan, seed=seed) for seed in range(3)]  # 5000 steps each, missed
+    runs += [_trial("baseline", 2000, pair="stack2_to_stairs3", seed=3)]  # a baseline only: no row of its own
+    uri = make_store(tmp_path, "table1-small", runs)
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    rows = {r["pair"]: r for r in csv.DictReader(open(tmp_path / "out" / "table1_significance.csv"))}
+    assert list(rows) == ["2 stack -> 3 stack"]
+    first = rows["2 stack -> 3 stack"]
+    # The baseline never reached the target in the 5 000 steps its trials ran.
+    assert (first["median: options"], first["median: baseline"], first["median: share weights"]) == (
+        "1100",
+        "> 5000",
+        "n/a",
+    )
+    assert first["Welch P vs baseline"] == "n/a"  # no baseline trial reached it: nothing for Welch
+    assert float(first["log-rank P vs baseline"].replace("< ", "")) < 0.1  # the misses count
+    assert first["Welch P vs share weights"] == first["log-rank P vs share weights"] == "n/a"
+    assert "| 2 stack -> 3 stack | 1100 | > 5000 | n/a | n/a |" in (tmp_path / "out" / "table1.md").read_text()
 
 
 def test_a_trial_rerun_from_a_later_commit_counts_once_as_its_latest_run(tmp_path) -> None:

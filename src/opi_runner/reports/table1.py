@@ -7,7 +7,9 @@ Reads the MLflow experiment ``table1-<scale>`` and the runs committed in its arc
 (``<out>/runs/table1-<scale>.jsonl``, :func:`~opi_runner.reports.store.report_runs`) and
 writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
 "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, and
-the paper's numbers beside ours. Beside the table: ``table1_sources.csv`` (also in ``table1.md``),
+the paper's numbers beside ours. Beside the table: ``table1_significance.csv`` (also in
+``table1.md``), options against each baseline by Welch's test and by a log-rank test that counts
+the trials that missed the target (:func:`significance_rows`), ``table1_sources.csv`` (also in ``table1.md``),
 the source tasks' DQNs (:func:`source_rows`), ``table1_runs.csv`` (also in ``table1.md``), the
 commits and hours the trials ran (:func:`run_spans`), and the learning curves of every pair,
 ``table1_curves/<pair>.png`` and the overview ``table1_curves.png`` (:func:`pair_curves`).
@@ -20,13 +22,17 @@ import math
 import sys
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.config import TransferConfig
+
+if TYPE_CHECKING:
+    from scipy.stats import CensoredData
 
 METHODS = ("options", "baseline", "share_weights")
 METHOD_TITLES = {"options": "Options", "baseline": "Baseline", "share_weights": "Share weights"}
@@ -61,9 +67,15 @@ def mean_std(values: Sequence[float], digits: int = 0) -> str:
 
 @dataclass
 class Cell:
-    """The trials of one (pair, method): steps to 80% per trial, NaN for never."""
+    """The trials of one (pair, method): steps to 80% per trial, NaN for never.
+
+    :ivar steps: env steps until the target was met, NaN where a trial never met it.
+    :ivar steps_run: env steps each trial ran (its budget where it missed the target), the
+        censoring time of a miss; empty where the runs do not say (no log-rank test then).
+    """
 
     steps: list[float]
+    steps_run: list[float] = field(default_factory=list)
 
     @property
     def reached(self) -> np.ndarray:
@@ -79,6 +91,56 @@ class Cell:
         text = mean_std(r) if len(r) else "-"
         return text if len(r) == n else f"{text} ({len(r)}/{n})"
 
+    def censored(self) -> "CensoredData | None":
+        """The trials as :class:`scipy.stats.CensoredData`: a miss is right-censored at the
+        steps it ran. ``None`` when there are no trials or the runs do not say how long each ran."""
+        from scipy.stats import CensoredData
+
+        if not self.steps or len(self.steps_run) != len(self.steps):
+            return None
+        steps, ran = np.asarray(self.steps, dtype=float), np.asarray(self.steps_run, dtype=float)
+        missed = ~np.isfinite(steps)
+        return CensoredData(uncensored=steps[~missed], right=ran[missed])
+
+    def median_text(self) -> str:
+        """Kaplan-Meier median of the steps to the target, the misses censored: "> N" when
+        fewer than half the trials reached it within the N steps they ran ("n/a": no trials
+        or no steps run)."""
+        from scipy.stats import ecdf
+
+        data = self.censored()
+        if data is None:
+            return "n/a"
+        if not len(self.reached):
+            return f"> {max(self.steps_run):.0f}"
+        survival = ecdf(data).sf
+        below = np.flatnonzero(survival.probabilities <= 0.5)
+        return f"{survival.quantiles[below[0]]:.0f}" if len(below) else f"> {max(self.steps_run):.0f}"
+
+
+def welch_p(a: Cell, b: Cell) -> float | None:
+    """Two-sided Welch's t-test P over the trials that reached the target (the paper's test),
+    ``None`` with fewer than two such trials in either cell."""
+    from scipy.stats import ttest_ind
+
+    x, y = a.reached, b.reached
+    if len(x) < 2 or len(y) < 2:
+        return None
+    return float(ttest_ind(x, y, equal_var=False).pvalue)
+
+
+def logrank_p(a: Cell, b: Cell) -> float | None:
+    """Two-sided log-rank test P of the steps to the target over all trials, each miss censored
+    at the steps it ran: unlike Welch's over the trials that reached it, a miss counts (as
+    slower than every step it ran). ``None`` when either cell lacks trials or their steps run,
+    or when no trial of either reached the target."""
+    from scipy.stats import logrank
+
+    x, y = a.censored(), b.censored()
+    if x is None or y is None or not (len(a.reached) or len(b.reached)):
+        return None
+    return float(logrank(x, y).pvalue)
+
 
 def beats(options: Cell, baseline: Cell) -> bool:
     """Options significantly faster than a baseline: Welch's t-test P < 0.1 with a lower mean,
@@ -86,9 +148,7 @@ def beats(options: Cell, baseline: Cell) -> bool:
 
     Conservative where budgets censor trials: options must have reached the target in every
     trial, and a baseline's trials that never did are left out (which can only make it look
-    faster)."""
-    from scipy.stats import ttest_ind
-
+    faster); :func:`logrank_p` is the test that counts them."""
     a, b = options.reached, baseline.reached
     if not len(a) or len(a) < len(options.steps) or not baseline.steps:
         return False  # options missed a trial, or the baseline did not run: nothing to compare
@@ -96,7 +156,8 @@ def beats(options: Cell, baseline: Cell) -> bool:
         return True
     if len(a) < 2 or len(b) < 2 or a.mean() >= b.mean():
         return False
-    return bool(ttest_ind(a, b, equal_var=False).pvalue < P_THRESHOLD)
+    p = welch_p(options, baseline)
+    return p is not None and p < P_THRESHOLD
 
 
 def trial_key(run: Run) -> tuple[str | None, ...]:
@@ -125,11 +186,15 @@ def trial_pairs(run: Run) -> list[str]:
 
 
 def collect_cells(runs: Iterable[dict]) -> dict[str, dict[str, Cell]]:
-    """Group finished runs by pair and method. Each run: {"pair", "method", "steps_to_80pct"}."""
+    """Group finished runs by pair and method. Each run: {"pair", "method", "steps_to_80pct"} and
+    optionally "steps_run" (the env steps it ran; a cell gets them only when all its runs say)."""
     cells: dict[str, dict[str, Cell]] = defaultdict(lambda: {m: Cell([]) for m in METHODS})
     for run in runs:
         if run["pair"] in PAPER and run["method"] in METHODS:
-            cells[run["pair"]][run["method"]].steps.append(float(run["steps_to_80pct"]))
+            cell = cells[run["pair"]][run["method"]]
+            cell.steps.append(float(run["steps_to_80pct"]))
+            if "steps_run" in run:
+                cell.steps_run.append(float(run["steps_run"]))
     return cells
 
 
@@ -141,6 +206,7 @@ def transfer_trials(runs: Iterable[Run]) -> list[dict]:
             "pair": pair,
             "method": r.params.get("transfer.method"),
             "steps_to_80pct": r.metrics.get("transfer/steps_to_80pct", math.nan),
+            "steps_run": r.metrics["transfer/num_timesteps"],
         }
         for r in runs
         if "transfer/num_timesteps" in r.metrics
@@ -459,6 +525,40 @@ def run_spans(runs: Iterable[Run], gap_hours: float = 1.0) -> list[list[str]]:
     return rows
 
 
+#: The tests beside the table: medians over all trials (misses censored) and both tests' P.
+SIGNIFICANCE_HEADER = [
+    "pair",
+    "median: options",
+    "median: baseline",
+    "median: share weights",
+    "Welch P vs baseline",
+    "log-rank P vs baseline",
+    "Welch P vs share weights",
+    "log-rank P vs share weights",
+]
+
+
+def _p_text(p: float | None) -> str:
+    return "n/a" if p is None else ("< 0.01" if p < 0.005 else f"{p:.2f}")
+
+
+def significance_rows(cells: dict[str, dict[str, Cell]]) -> list[list[str]]:
+    """Per pair whose options ran (the paper's order): each method's Kaplan-Meier median steps
+    (:meth:`Cell.median_text`), then options against each baseline by Welch's t-test over the
+    trials that reached the target (:func:`welch_p`, the bold rule's) and by the log-rank test
+    over all trials (:func:`logrank_p`)."""
+    rows = []
+    for pair, (title, _) in PAPER.items():
+        cell = cells.get(pair)
+        if cell is None or not cell["options"].steps:
+            continue
+        tests = []
+        for other in ("baseline", "share_weights"):
+            tests += [_p_text(welch_p(cell["options"], cell[other])), _p_text(logrank_p(cell["options"], cell[other]))]
+        rows.append([title, *(cell[m].median_text() for m in METHODS), *tests])
+    return rows
+
+
 def _paper_text(value: tuple[float, float] | None) -> str:
     return "-" if value is None else f"{value[0]:.0f} +- {value[1]:.0f}"
 
@@ -501,15 +601,21 @@ def write_tables(
         writer = csv.writer(fh)
         writer.writerow(header)
         writer.writerows(rows)
+    significance = significance_rows(cells)
     (out / "table1.md").write_text(
         f"Table 1 (scale={scale}): time steps until the goal was reached in {metric}; "
         "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
         "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
         + _md_table(header, md)
+        + _significance_md(significance)
         + ("" if sources is None else _sources_md(sources))
         + ("" if spans is None else _spans_md(spans))
     )
-    for name, head, body in (("table1_sources.csv", SOURCE_HEADER, sources), ("table1_runs.csv", RUNS_HEADER, spans)):
+    for name, head, body in (
+        ("table1_significance.csv", SIGNIFICANCE_HEADER, significance),
+        ("table1_sources.csv", SOURCE_HEADER, sources),
+        ("table1_runs.csv", RUNS_HEADER, spans),
+    ):
         if body is not None:
             with open(out / name, "w", newline="") as fh:
                 writer = csv.writer(fh)
@@ -525,6 +631,19 @@ def write_tables(
 
 def _md_table(header: Sequence[str], lines: Sequence[str]) -> str:
     return "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(lines) + "\n"
+
+
+def _significance_md(rows: list[list[str]]) -> str:
+    if not rows:
+        return ""
+    return (
+        "\nOptions against each baseline, per pair whose options ran. Median: the Kaplan-Meier median of the "
+        "steps to the target over all trials, a trial that missed it censored at the steps it ran "
+        '("> N": fewer than half reached it). Welch P: the bold rule\'s t-test over the trials that '
+        "reached the target (n/a with fewer than two in either arm). Log-rank P: all trials, the "
+        "misses censored; it counts a miss as slower than every step it ran. Both two-sided.\n\n"
+        + _md_table(SIGNIFICANCE_HEADER, ["| " + " | ".join(row) + " |" for row in rows])
+    )
 
 
 def _sources_md(sources: list[list[str]]) -> str:
@@ -562,7 +681,8 @@ def main(argv: list[str] | None = None) -> int:
     pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
     print(
-        f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_sources.csv, table1_runs.csv, "
+        f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_significance.csv, "
+        "table1_sources.csv, table1_runs.csv, "
         f"table1_curves.png and {len(pictures) - 1} pair figures in table1_curves/"
         + ("" if archive is None else f"; the runs behind them: {archive}")
     )
