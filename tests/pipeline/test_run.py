@@ -33,6 +33,8 @@ def test_tabular_envs_end_to_end(runner, env: str) -> None:
     ):
         assert key in m, key
     assert m["plan/mean_episode_reward"] <= m["plan/optimal_episode_reward"] + 1e-9
+    # The whole OPI's seconds, every iteration's, not the last iteration's alone.
+    assert m["partition/iterations"] > 1 and m["partition/seconds"] > m["partition/last_iteration_seconds"] > 0
     assert tags["opi.seed"] == "0" and "git.commit" in tags and tags["opi.cache.collect"].startswith("collect-")
     assert params["env.name"] == env and params["scale.name"] == "smoke"
     import mlflow

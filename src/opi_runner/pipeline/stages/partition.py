@@ -92,10 +92,14 @@ def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: 
         "partition/iterations": float(len(result.trace)),
         "partition/converged": float(result.converged),
     }
+    # The last classifier's fit metrics (accuracy, best step, ...): the one the partition keeps.
     last = result.trace[-1] if result.trace else {}
     for name, value in last.items():
         if name not in ("iteration", "num_blocks", "num_state_blocks") and isinstance(value, (int, float)):
             metrics[f"partition/{name}"] = float(value)
+    # Seconds of the whole OPI, every iteration's fit and projection, not the last one's alone.
+    metrics["partition/seconds"] = float(sum(entry.get("seconds", 0.0) for entry in result.trace))
+    metrics["partition/last_iteration_seconds"] = float(last.get("seconds", 0.0))
     store = TransitionStore.load(collected.path / "dataset.npz")
     model = exact_model_for(cfg.env.id, env)
     reference = None
