@@ -46,6 +46,32 @@ def test_the_log_rank_test_counts_the_trials_that_missed_the_target() -> None:
     assert logrank_p(never, never) is None and welch_p(options, never) is None
 
 
+def test_a_dagger_marks_options_sooner_than_both_baselines_by_the_log_rank_test(tmp_path) -> None:
+    """Options that always reach the target against baselines that mostly miss it: not bold
+    (Welch over the few baseline trials that reached it is not significant), but the log-rank
+    test over all trials is, in options' favour; the reverse gets no dagger."""
+    fast = [8000, 10000, 12000, 9000, 15000]
+    slow = [14000, 19000, math.nan, math.nan, math.nan]
+    ran = [14000, 19000, 20000, 20000, 20000]
+
+    def runs(pair, options, others):
+        return [
+            {"pair": pair, "method": method, "steps_to_80pct": steps, "steps_run": budget}
+            for method, values, budgets in (("options", *options), ("baseline", *others), ("share_weights", *others))
+            for steps, budget in zip(values, budgets)
+        ]
+
+    cells = collect_cells(
+        runs("stack2_to_stack3", (fast, fast), (slow, ran)) + runs("stack2_to_stairs3", (slow, ran), (fast, fast))
+    )
+    assert not beats(cells["stack2_to_stack3"]["options"], cells["stack2_to_stack3"]["baseline"])
+    write_tables(cells, tmp_path, "smoke")
+    md = (tmp_path / "table1.md").read_text()
+    assert "| 2 stack -> 3 stack | 5 | 10800 +- 2775 † |" in md
+    assert "| 2 stack -> stairs 3 | 5 | 16500 +- 3536 (2/5) |" in md  # slower: P < 0.1, no dagger
+    assert r"10800 $\pm$ 2775$^\dagger$" in (tmp_path / "table1.tex").read_text()
+
+
 def test_the_median_counts_the_misses_as_censored() -> None:
     assert Cell([3000, 1000, 2000, math.nan, math.nan], [3000, 1000, 2000, 20000, 20000]).median_text() == "3000"
     assert (

@@ -24,7 +24,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -129,17 +129,31 @@ def welch_p(a: Cell, b: Cell) -> float | None:
     return float(ttest_ind(x, y, equal_var=False).pvalue)
 
 
-def logrank_p(a: Cell, b: Cell) -> float | None:
-    """Two-sided log-rank test P of the steps to the target over all trials, each miss censored
-    at the steps it ran: unlike Welch's over the trials that reached it, a miss counts (as
-    slower than every step it ran). ``None`` when either cell lacks trials or their steps run,
-    or when no trial of either reached the target."""
+def logrank_result(a: Cell, b: Cell) -> Any:
+    """Log-rank test (:func:`scipy.stats.logrank`) of the steps to the target over all trials,
+    each miss censored at the steps it ran: unlike Welch's over the trials that reached it, a
+    miss counts (as slower than every step it ran). A positive statistic: ``a`` reached the
+    target sooner than ``b``. ``None`` when either cell lacks trials or their steps run, or
+    when no trial of either reached the target."""
     from scipy.stats import logrank
 
     x, y = a.censored(), b.censored()
     if x is None or y is None or not (len(a.reached) or len(b.reached)):
         return None
-    return float(logrank(x, y).pvalue)
+    return logrank(x, y)
+
+
+def logrank_p(a: Cell, b: Cell) -> float | None:
+    """Two-sided P of :func:`logrank_result`, ``None`` where it has no test."""
+    result = logrank_result(a, b)
+    return None if result is None else float(result.pvalue)
+
+
+def faster_by_logrank(options: Cell, other: Cell) -> bool:
+    """Options significantly sooner at the target than ``other`` by the log-rank test over all
+    trials: P < 0.1 and a positive statistic (options reached it more often than expected)."""
+    result = logrank_result(options, other)
+    return result is not None and result.statistic > 0 and result.pvalue < P_THRESHOLD
 
 
 def beats(options: Cell, baseline: Cell) -> bool:
@@ -586,14 +600,19 @@ def write_tables(
         cell = cells.get(pair, {m: Cell([]) for m in METHODS})
         trials = max(len(cell[m].steps) for m in METHODS)
         bold = beats(cell["options"], cell["baseline"]) and beats(cell["options"], cell["share_weights"])
+        dagger = faster_by_logrank(cell["options"], cell["baseline"]) and faster_by_logrank(
+            cell["options"], cell["share_weights"]
+        )
         ours = [cell[m].text() for m in METHODS]
         paper = [_paper_text(v) for v in paper_cells]
         rows.append([title, str(trials), *ours, *paper])
-        md_ours = [f"**{ours[0]}**" if bold else ours[0], *ours[1:]]
+        md_ours = [(f"**{ours[0]}**" if bold else ours[0]) + (" †" if dagger else ""), *ours[1:]]
         md.append(f"| {title} | {trials} | " + " | ".join(md_ours) + " | " + " | ".join(paper) + " |")
         tex_ours = [o.replace("+-", r"$\pm$") for o in ours]
         if bold:
             tex_ours[0] = r"\textbf{" + tex_ours[0] + "}"
+        if dagger:
+            tex_ours[0] += r"$^\dagger$"
         tex_title = title.replace("->", r"$\to$")
         tex_paper = [p.replace("+-", r"$\pm$") for p in paper]
         tex.append(f"{tex_title} & {trials} & " + " & ".join(tex_ours + tex_paper) + r" \\")
@@ -605,7 +624,8 @@ def write_tables(
     (out / "table1.md").write_text(
         f"Table 1 (scale={scale}): time steps until the goal was reached in {metric}; "
         "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
-        "bold: Welch's t-test P < 0.1 against both baselines.\n\n"
+        "bold: Welch's t-test P < 0.1 against both baselines (the paper's rule); †: options sooner "
+        "at the target than both baselines by the log-rank test over all trials, misses censored, P < 0.1.\n\n"
         + _md_table(header, md)
         + _significance_md(significance)
         + ("" if sources is None else _sources_md(sources))
