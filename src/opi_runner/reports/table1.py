@@ -6,8 +6,9 @@
 Reads the MLflow experiment ``table1-<scale>`` and the runs committed in its archive
 (``<out>/runs/table1-<scale>.jsonl``, :func:`~opi_runner.reports.store.report_runs`) and
 writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
-"-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, and
-the paper's numbers beside ours. Beside the table: ``table1_significance.csv`` (also in
+"-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, a
+dagger where the log-rank test over all trials does with options sooner, and the paper's numbers
+beside ours. Beside the table: ``table1_significance.csv`` (also in
 ``table1.md``), options against each baseline by Welch's test and by a log-rank test that counts
 the trials that missed the target (:func:`significance_rows`), ``table1_sources.csv`` (also in ``table1.md``),
 the source tasks' DQNs (:func:`source_rows`), ``table1_runs.csv`` (also in ``table1.md``), the
