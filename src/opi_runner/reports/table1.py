@@ -169,9 +169,9 @@ def beats(options: Cell, baseline: Cell) -> bool:
         return False  # options missed a trial, or the baseline did not run: nothing to compare
     if not len(b):
         return True
-    if len(a) < 2 or len(b) < 2 or a.mean() >= b.mean():
+    if a.mean() >= b.mean():
         return False
-    p = welch_p(options, baseline)
+    p = welch_p(options, baseline)  # None with fewer than two reached trials in either
     return p is not None and p < P_THRESHOLD
 
 
@@ -654,34 +654,43 @@ def _md_table(header: Sequence[str], lines: Sequence[str]) -> str:
     return "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(lines) + "\n"
 
 
+def _md_section(caption: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A captioned markdown table of ``rows`` as it follows the main table in ``table1.md``."""
+    return f"\n{caption}\n\n" + _md_table(header, ["| " + " | ".join(row) + " |" for row in rows])
+
+
 def _significance_md(rows: list[list[str]]) -> str:
     if not rows:
         return ""
-    return (
-        "\nOptions against each baseline, per pair whose options ran. Median: the Kaplan-Meier median of the "
+    return _md_section(
+        "Options against each baseline, per pair whose options ran. Median: the Kaplan-Meier median of the "
         "steps to the target over all trials, a trial that missed it censored at the steps it ran "
         '("> N": fewer than half reached it). Welch P: the bold rule\'s t-test over the trials that '
         "reached the target (n/a with fewer than two in either arm). Log-rank P: all trials, the "
-        "misses censored; it counts a miss as slower than every step it ran. Both two-sided.\n\n"
-        + _md_table(SIGNIFICANCE_HEADER, ["| " + " | ".join(row) + " |" for row in rows])
+        "misses censored; it counts a miss as slower than every step it ran. Both two-sided.",
+        SIGNIFICANCE_HEADER,
+        rows,
     )
 
 
 def _sources_md(sources: list[list[str]]) -> str:
-    return (
-        "\nSource tasks: the source DQN's greedy success rate on its own task after collection "
+    return _md_section(
+        "Source tasks: the source DQN's greedy success rate on its own task after collection "
         "(mean +- std over seeds), collection steps and rewarded transitions in its dataset (means), "
         "then its OPI partition: blocks, seeds on which OPI converged (the others stopped at the "
-        "block cap), ARI against the ground truth, and the planning reward of its quotient MDP.\n\n"
-        + _md_table(SOURCE_HEADER, ["| " + " | ".join(row) + " |" for row in sources])
+        "block cap), ARI against the ground truth, and the planning reward of its quotient MDP.",
+        SOURCE_HEADER,
+        sources,
     )
 
 
 def _spans_md(spans: list[list[str]]) -> str:
-    return (
-        "\nRuns behind the table: per commit and stretch of work, the first trial's start and the "
+    return _md_section(
+        "Runs behind the table: per commit and stretch of work, the first trial's start and the "
         "last one's end, the trials finished, and the hours their jobs ran (n jobs at a time: up to "
-        "n times the wall hours).\n\n" + _md_table(RUNS_HEADER, ["| " + " | ".join(row) + " |" for row in spans])
+        "n times the wall hours).",
+        RUNS_HEADER,
+        spans,
     )
 
 
