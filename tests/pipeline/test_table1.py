@@ -196,6 +196,7 @@ def _yaml(path: Path) -> dict:
 
 @pytest.mark.parametrize("scale,trials", [("smoke", 1), ("small", 5), ("paper", 10)])
 def test_each_scales_template_runs_every_pair_method_and_trial(scale: str, trials: int) -> None:
+    assert table1.TRIALS[scale] == trials  # what the report counts as left to run
     template = _yaml(ROOT / "multirun_templates" / "sweep" / f"table1_{scale}.yaml")
     params = template["hydra"]["sweeper"]["params"]
     assert params["+table1_pair"].split(",") == list(table1.PAPER)
@@ -209,7 +210,65 @@ def test_each_pair_runs_on_its_source_task(pair: str) -> None:
     overrides = _yaml(ROOT / "multirun_templates" / "table1_pair" / f"{pair}.yaml")["defaults"]
     transfer = _yaml(ROOT / "conf" / "transfer" / f"{pair}.yaml")
     assert overrides == [{"override /env": transfer["source"]}, {"override /transfer": pair}]
-    assert table1.TARGETS[pair] == transfer["target"]
+    assert (table1.SOURCES[pair], table1.TARGETS[pair]) == (transfer["source"], transfer["target"])
+
+
+def test_the_trials_left_to_run_are_the_grids_without_a_finished_run_grouped_by_source(tmp_path) -> None:
+    """Options and share weights per (source, seed), so that one lane's first trial builds the
+    source the next ones read; a baseline once per target and seed, whichever pair ran it; a failed
+    run leaves its trial to run. ``--todo`` prints them as run.py overrides and writes nothing."""
+    runs = [
+        _trial("options", 1000, pair="stack2_to_stack3", seed=0),
+        _trial("share_weights", 2000, pair="stack2_to_stack3", seed=1, status="FAILED"),
+        _trial("baseline", 4000, pair="component3_to_stack3", seed=0),  # stack 3's baseline, seed 0
+        _trial("baseline", math.nan, pair="stack3_to_two_stacks", seed=1),  # a miss is finished
+    ]
+    uri = make_store(tmp_path, "table1-small", runs)
+    out = tmp_path / "out"
+    argv = ["--scale", "small", "--tracking-uri", uri, "--out", str(out), "--trials", "2"]
+    todo = table1.trials_to_run(finished_runs(uri, "table1-small", ()), 2)
+    # 10 pairs x 2 methods x 2 seeds + 4 targets x 2 seeds, less the 3 finished trials
+    assert len(todo) == 40 + 8 - 3 and len(set(todo)) == len(todo)
+    assert todo[:4] == [
+        (0, "stack2_to_stack3", "share_weights"),
+        (0, "stack2_to_stairs3", "options"),
+        (0, "stack2_to_stairs3", "share_weights"),
+        (0, "stack2_to_component3", "options"),
+    ]
+    assert (1, "stack2_to_stack3", "share_weights") in todo
+    baselines = [t for t in todo if t[2] == "baseline"]
+    assert baselines == [
+        (1, "stack2_to_stack3", "baseline"),
+        (0, "stack3_to_two_stacks", "baseline"),
+        (0, "stack2_to_stairs3", "baseline"),
+        (1, "stack2_to_stairs3", "baseline"),
+        (0, "stack2_to_component3", "baseline"),
+        (1, "stack2_to_component3", "baseline"),
+    ]
+    sources = [table1.SOURCES[pair] for _, pair, method in todo if method != "baseline"]
+    assert sources == sorted(sources, key=list(dict.fromkeys(table1.SOURCES.values())).index)
+
+    assert table1.main([*argv, "--todo"]) == 0
+    assert not out.exists()  # a query: neither the tables nor the archive are written
+    assert table1.main(argv) == 0
+    md = (out / "table1.md").read_text()
+    assert "Still to run for 2 trials per cell: 45 trials" in md
+    assert "| pucks_stack2 | 0 | stack2_to_stack3 share_weights, stack2_to_stairs3 options," in md
+    assert "| no source (baselines) | 1 | stack2_to_stack3 baseline, stack2_to_stairs3 baseline," in md
+
+
+def test_the_todo_lines_are_overrides_that_compose_into_the_trial() -> None:
+    from hydra import compose, initialize_config_dir
+
+    (line,) = table1.todo_overrides([(3, "stairs3_to_two_stacks", "share_weights")])
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[*line.split(), "+sweep=table1_small"])
+    assert (cfg.seed, cfg.transfer.name, cfg.transfer.method, cfg.env.name) == (
+        3,
+        "stairs3_to_two_stacks",
+        "share_weights",
+        "pucks_stairs3",
+    )
 
 
 def test_a_targets_baseline_trials_count_in_every_pair_into_it_once_per_seed(tmp_path) -> None:

@@ -155,10 +155,12 @@ def write_archive(path: Path, runs: Sequence[Run]) -> None:
     partial.replace(path)
 
 
-def report_runs(uri: str, experiment: str, history: Sequence[str], archive: Path | None) -> list[Run]:
+def report_runs(
+    uri: str, experiment: str, history: Sequence[str], archive: Path | None, *, update: bool = True
+) -> list[Run]:
     """A report's runs: the store's finished runs of ``experiment`` and those kept in
     ``archive`` (a run in both counts once, as the store has it), oldest first; the union is
-    written back to ``archive``.
+    written back to ``archive`` (unless ``update`` is False: a query that writes nothing).
 
     The archive is committed with the report's results: a store lives in one checkout, and a
     table that takes several sessions' runs (Table 1, Figure 5) would otherwise lose the runs of
@@ -171,7 +173,7 @@ def report_runs(uri: str, experiment: str, history: Sequence[str], archive: Path
     merged = {r.run_id: r for r in kept}
     merged.update({r.run_id: r for r in stored})
     runs = sorted(merged.values(), key=lambda r: r.start_time)
-    if archive is not None:
+    if archive is not None and update:
         write_archive(archive, runs)
     return runs
 

@@ -51,8 +51,11 @@ PAPER: dict[str, tuple[str, tuple[tuple[float, float] | None, ...]]] = {
     "component3_to_stack3": ("component 3 -> 3 stack", ((3729, 742), (5335, 1540), (8540, 4908))),
     "component3_to_stairs3": ("component 3 -> stairs 3", ((3310, 627), (4061, 1382), (2918, 328))),
 }
-#: Each pair's target task (``conf/transfer/<pair>.yaml``'s ``target``).
+#: Each pair's source and target task (``conf/transfer/<pair>.yaml``'s ``source`` and ``target``).
+SOURCES = {pair: "pucks_" + pair.split("_to_", 1)[0] for pair in PAPER}
 TARGETS = {pair: "pucks_" + pair.split("_to_", 1)[1] for pair in PAPER}
+#: Trials per cell at each scale: multirun_templates/sweep/table1_<scale>.yaml runs seeds range(n).
+TRIALS = {"smoke": 1, "small": 5, "paper": 10}
 P_THRESHOLD = 0.1
 # The per-episode success series of every transfer run (1.0/0.0 at the env step the episode ended).
 HISTORY = ("transfer/success",)
@@ -211,6 +214,36 @@ def collect_cells(runs: Iterable[dict]) -> dict[str, dict[str, Cell]]:
             if "steps_run" in run:
                 cell.steps_run.append(float(run["steps_run"]))
     return cells
+
+
+def trials_to_run(runs: Iterable[Run], trials: int) -> list[tuple[int, str, str]]:
+    """The ``(seed, pair, method)`` trials of a table of ``trials`` seeds that have no finished run
+    among ``runs``, in the order that shares sources: per source task and seed, the options and
+    share-weights trials that read it (the first one run builds it: DQN collection and OPI), then
+    per target the baselines, each named by the first pair into its target (they read no source,
+    and one counts in every pair into its target: :func:`trial_pairs`)."""
+    done = {trial_key(r) for r in runs if "transfer/num_timesteps" in r.metrics}
+    todo = []
+    for source in dict.fromkeys(SOURCES.values()):
+        for seed in range(trials):
+            todo += [
+                (seed, pair, method)
+                for pair in PAPER
+                if SOURCES[pair] == source
+                for method in ("options", "share_weights")
+                if (method, pair, str(seed)) not in done
+            ]
+    for target in dict.fromkeys(TARGETS.values()):
+        first_pair = next(pair for pair in PAPER if TARGETS[pair] == target)
+        todo += [
+            (seed, first_pair, "baseline") for seed in range(trials) if ("baseline", target, str(seed)) not in done
+        ]
+    return todo
+
+
+def todo_overrides(todo: Sequence[tuple[int, str, str]]) -> list[str]:
+    """One line of ``run.py`` overrides per trial of :func:`trials_to_run`."""
+    return [f"seed={seed} +table1_pair={pair} transfer.method={method}" for seed, pair, method in todo]
 
 
 def transfer_trials(runs: Iterable[Run]) -> list[dict]:
@@ -585,11 +618,13 @@ def write_tables(
     sources: list[list[str]] | None = None,
     metric: str = ">= 80% of a 50-episode window",
     spans: list[list[str]] | None = None,
+    todo: tuple[int, list[tuple[int, str, str]]] | None = None,
 ) -> list[list[str]]:
     """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows; with
     ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md, with
-    ``spans`` (:func:`run_spans`) table1_runs.csv and its table in table1.md. ``metric`` says
-    in the caption what the steps count to (:func:`metric_text`)."""
+    ``spans`` (:func:`run_spans`) table1_runs.csv and its table in table1.md, with ``todo``
+    (the trials per cell and :func:`trials_to_run`'s list) what is left to run in table1.md.
+    ``metric`` says in the caption what the steps count to (:func:`metric_text`)."""
     out.mkdir(parents=True, exist_ok=True)
     header = (
         ["pair", "trials"]
@@ -631,6 +666,7 @@ def write_tables(
         + _significance_md(significance)
         + ("" if sources is None else _sources_md(sources))
         + ("" if spans is None else _spans_md(spans))
+        + ("" if todo is None else _todo_md(*todo))
     )
     for name, head, body in (
         ("table1_significance.csv", SIGNIFICANCE_HEADER, significance),
@@ -694,6 +730,23 @@ def _spans_md(spans: list[list[str]]) -> str:
     )
 
 
+def _todo_md(trials: int, todo: Sequence[tuple[int, str, str]]) -> str:
+    if not todo:
+        return f"\nNothing left to run: every cell has its {trials} trials.\n"
+    groups: dict[tuple[str, int], list[str]] = defaultdict(list)
+    for seed, pair, method in todo:
+        reads = "no source (baselines)" if method == "baseline" else SOURCES[pair]
+        groups[reads, seed].append(f"{pair} {method}")
+    return _md_section(
+        f"Still to run for {trials} trials per cell: {len(todo)} trials, per source task and seed "
+        "(the first trial run builds the source: DQN collection and OPI; a baseline reads none, and one "
+        f"counts in every pair into its target). `python -m opi_runner.reports.table1 --todo` prints "
+        "them as run.py overrides, one trial per line.",
+        ["reads", "seed", "trials"],
+        [[reads, str(seed), ", ".join(names)] for (reads, seed), names in groups.items()],
+    )
+
+
 def metric_text(curves: dict[str, PairCurves]) -> str:
     """The caption's metric from the runs' own settings (the paper's when no run says)."""
     settings = sorted({(c.rate, c.window) for c in curves.values()}) or [(TransferConfig.rate, TransferConfig.window)]
@@ -701,13 +754,38 @@ def metric_text(curves: dict[str, PairCurves]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = report_parser(__doc__).parse_args(argv)
+    parser = report_parser(__doc__)
+    parser.add_argument(
+        "--trials", type=int, default=None, help="trials per cell the table is to have (default: the scale's sweep's)"
+    )
+    parser.add_argument(
+        "--todo",
+        action="store_true",
+        help="print the trials still to run as run.py overrides, one per line, and write nothing",
+    )
+    args = parser.parse_args(argv)
+    trials = TRIALS[args.scale] if args.trials is None else args.trials
+    if trials < 1:
+        parser.error(f"--trials must be >= 1, got {trials}")
     experiment = args.experiment or f"table1-{args.scale}"
     archive = parsed_archive(args, experiment)
+    if args.todo:
+        # Read the archive but leave it as it is: a query, not a report.
+        runs = latest_per(report_runs(args.tracking_uri, experiment, HISTORY, archive, update=False), trial_key)
+        print("\n".join(todo_overrides(trials_to_run(runs, trials))))
+        return 0
     runs = latest_per(report_runs(args.tracking_uri, experiment, HISTORY, archive), trial_key)
     curves = pair_curves(curve_trials(runs))
     cells = collect_cells(transfer_trials(runs))
-    rows = write_tables(cells, args.out, args.scale, source_rows(runs), metric_text(curves), run_spans(runs))
+    rows = write_tables(
+        cells,
+        args.out,
+        args.scale,
+        source_rows(runs),
+        metric_text(curves),
+        run_spans(runs),
+        (trials, trials_to_run(runs, trials)),
+    )
     pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
     print(
