@@ -66,7 +66,7 @@ def test_a_later_sessions_runs_add_to_the_archive_and_its_reruns_replace_them(tm
     _report(uri, out)
     rows = _table(out)
     assert rows["2 stack -> 3 stack"]["Options (ours)"] == "1500 +- 707"  # seeds 0 (1000) and 1 (2000)
-    assert rows["2 stack -> 3 stack"]["Baseline (ours)"] == "4000 +- 0"
+    assert rows["2 stack -> 3 stack"]["Baseline (ours)"] == "4000 +- 0 (1/1)"  # one trial in a row of two
     assert rows["component 3 -> 3 stack"]["Share weights (ours)"] == "6000 +- 0"
     assert len(read_archive(out / "runs" / "table1-small.jsonl")) == 5  # every run is kept
     # The same store reported twice: each of its runs once.
@@ -150,7 +150,8 @@ def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() 
 
 
 COMMITTED = {
-    "table1-small": ("table1.md", "table1.csv", "table1_significance.csv", "table1_sources.csv", "table1_runs.csv")
+    "table1-small": ("table1.md", "table1.csv", "table1_significance.csv", "table1_sources.csv", "table1_runs.csv"),
+    "fig5-small": ("fig5.csv",),
 }
 
 

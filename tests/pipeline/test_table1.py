@@ -124,6 +124,9 @@ def test_cell_text_counts_the_trials_that_reached_the_target() -> None:
     assert Cell([1000.0, math.nan, 1200.0]).text() == "1100 +- 141 (2/3)"
     assert Cell([math.nan, math.nan]).text() == "- (0/2)"
     assert Cell([]).text() == "not run"
+    # A cell with fewer trials than its row says how many it has, even when all of them reached it.
+    assert Cell([1000.0, 1200.0]).text(row_trials=5) == "1100 +- 141 (2/2)"
+    assert Cell([1000.0, 1200.0]).text(row_trials=2) == "1100 +- 141"
 
 
 def _trial(method, steps, status="FINISHED", pair="stack2_to_stack3", seed=0):
@@ -152,7 +155,8 @@ def test_report_reads_finished_transfer_runs_from_mlflow(tmp_path) -> None:
         "3000 +- 0 (1/2)",
         "not run",
     )
-    assert rows["stairs 3 -> 3 stack"]["Share weights (ours)"] == "4000 +- 0"
+    # one trial in a row of two (the 3-stack baselines count in it too): it says so
+    assert rows["stairs 3 -> 3 stack"]["Share weights (ours)"] == "4000 +- 0 (1/1)"
 
 
 def test_report_writes_the_significance_of_each_pair_whose_options_ran(tmp_path) -> None:
@@ -290,7 +294,7 @@ def test_a_targets_baseline_trials_count_in_every_pair_into_it_once_per_seed(tmp
     rows = {r["pair"]: r for r in csv.DictReader(open(tmp_path / "out" / "table1.csv"))}
     for title in ("2 stack -> 3 stack", "stairs 3 -> 3 stack", "component 3 -> 3 stack"):
         assert rows[title]["Baseline (ours)"] == "4500 +- 707"  # seeds 0 (4000) and 1 (5000)
-    assert rows["component 3 -> 3 stack"]["Options (ours)"] == "1000 +- 0"
+    assert rows["component 3 -> 3 stack"]["Options (ours)"] == "1000 +- 0 (1/1)"  # of a row of two trials
     assert rows["2 stack -> 3 stack"]["Options (ours)"] == "not run"
     for title in ("2 stack -> stairs 3", "3 stack -> stairs 3", "component 3 -> stairs 3"):
         assert rows[title]["Baseline (ours)"] == "9000 +- 0"  # no transfer.target param: from the pair's name

@@ -5,7 +5,7 @@
 
 Reads the MLflow experiment ``table1-<scale>`` and the runs committed in its archive
 (``<out>/runs/table1-<scale>.jsonl``, :func:`~opi_runner.reports.store.report_runs`) and
-writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did),
+writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did, or n is below the row's trials),
 "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, a
 dagger where the log-rank test over all trials does with options sooner, and the paper's numbers
 beside ours. Beside the table: ``table1_significance.csv`` (also in
@@ -86,14 +86,15 @@ class Cell:
         values = np.asarray(self.steps, dtype=float)
         return values[np.isfinite(values)]
 
-    def text(self) -> str:
+    def text(self, row_trials: int = 0) -> str:
         """The cell: mean +- std of the trials that reached the target, "-" when none did;
-        "(k/n)" is added when only k of the n trials did, "not run" when there are no trials."""
+        "(k/n)" is added when only k of the n trials did, or when the cell has fewer trials than
+        its row's ``row_trials`` (a row still being run), "not run" when there are no trials."""
         r, n = self.reached, len(self.steps)
         if not n:
             return "not run"
         text = mean_std(r) if len(r) else "-"
-        return text if len(r) == n else f"{text} ({len(r)}/{n})"
+        return text if len(r) == n >= row_trials else f"{text} ({len(r)}/{n})"
 
     def censored(self) -> "CensoredData | None":
         """The trials as :class:`scipy.stats.CensoredData`: a miss is right-censored at the
@@ -639,7 +640,7 @@ def write_tables(
         dagger = faster_by_logrank(cell["options"], cell["baseline"]) and faster_by_logrank(
             cell["options"], cell["share_weights"]
         )
-        ours = [cell[m].text() for m in METHODS]
+        ours = [cell[m].text(trials) for m in METHODS]
         paper = [_paper_text(v) for v in paper_cells]
         rows.append([title, str(trials), *ours, *paper])
         md_ours = [(f"**{ours[0]}**" if bold else ours[0]) + (" †" if dagger else ""), *ours[1:]]
@@ -659,7 +660,8 @@ def write_tables(
     significance = significance_rows(cells)
     (out / "table1.md").write_text(
         f"Table 1 (scale={scale}): time steps until the goal was reached in {metric}; "
-        "mean +- std over the trials that reached it, (k/n) when only k of n trials did; '-' never; "
+        "mean +- std over the trials that reached it, (k/n) when only k of the cell's n trials did "
+        "or n is below the row's trials; '-' never; "
         "bold: Welch's t-test P < 0.1 against both baselines (the paper's rule); †: options sooner "
         "at the target than both baselines by the log-rank test over all trials, misses censored, P < 0.1.\n\n"
         + _md_table(header, md)
