@@ -771,12 +771,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--trials must be >= 1, got {trials}")
     experiment = args.experiment or f"table1-{args.scale}"
     archive = parsed_archive(args, experiment)
+    # --todo is a query, not a report: no histories to draw, and the archive is left as it is.
+    history = () if args.todo else HISTORY
+    runs = latest_per(report_runs(args.tracking_uri, experiment, history, archive, update=not args.todo), trial_key)
     if args.todo:
-        # Read the archive but leave it as it is: a query, not a report.
-        runs = latest_per(report_runs(args.tracking_uri, experiment, HISTORY, archive, update=False), trial_key)
         print("\n".join(todo_overrides(trials_to_run(runs, trials))))
         return 0
-    runs = latest_per(report_runs(args.tracking_uri, experiment, HISTORY, archive), trial_key)
     curves = pair_curves(curve_trials(runs))
     cells = collect_cells(transfer_trials(runs))
     rows = write_tables(
