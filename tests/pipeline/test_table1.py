@@ -180,6 +180,19 @@ def test_report_writes_the_significance_of_each_pair_whose_options_ran(tmp_path)
     assert "| 2 stack -> 3 stack | 1100 | > 5000 | n/a | n/a |" in (tmp_path / "out" / "table1.md").read_text()
 
 
+def test_a_pair_where_no_trial_reached_the_target_says_so_instead_of_n_a(tmp_path) -> None:
+    """Both arms ran and missed in every trial: the log-rank test has no event, which is a result
+    ("none reached"), not a missing arm ("n/a", as for share weights that did not run)."""
+    runs = [_trial(m, math.nan, pair="stack3_to_two_stacks", seed=s) for m in ("options", "baseline") for s in range(2)]
+    uri = make_store(tmp_path, "table1-small", runs)
+    assert table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(tmp_path / "out")]) == 0
+    row = next(csv.DictReader(open(tmp_path / "out" / "table1_significance.csv")))
+    assert row["pair"] == "3 stack -> 2 and 2 stacks"
+    assert (row["median: options"], row["median: baseline"]) == ("> 5000", "> 5000")
+    assert (row["Welch P vs baseline"], row["log-rank P vs baseline"]) == ("n/a", "none reached")
+    assert row["log-rank P vs share weights"] == "n/a"  # share weights did not run
+
+
 def test_a_trial_rerun_from_a_later_commit_counts_once_as_its_latest_run(tmp_path) -> None:
     """A sweep from a commit whose config differs reruns finished trials as new runs (stage
     cache hits); the report must not count a (pair, method, seed) twice."""

@@ -591,6 +591,14 @@ def _p_text(p: float | None) -> str:
     return "n/a" if p is None else ("< 0.01" if p < 0.005 else f"{p:.2f}")
 
 
+def _logrank_text(a: Cell, b: Cell) -> str:
+    """:func:`logrank_p` as the table shows it; "none reached" where both arms ran trials that
+    say how long they ran but none reached the target, so the test has no event to count."""
+    if a.censored() is not None and b.censored() is not None and not (len(a.reached) or len(b.reached)):
+        return "none reached"
+    return _p_text(logrank_p(a, b))
+
+
 def significance_rows(cells: dict[str, dict[str, Cell]]) -> list[list[str]]:
     """Per pair whose options ran (the paper's order): each method's Kaplan-Meier median steps
     (:meth:`Cell.median_text`), then options against each baseline by Welch's t-test over the
@@ -603,7 +611,7 @@ def significance_rows(cells: dict[str, dict[str, Cell]]) -> list[list[str]]:
             continue
         tests = []
         for other in ("baseline", "share_weights"):
-            tests += [_p_text(welch_p(cell["options"], cell[other])), _p_text(logrank_p(cell["options"], cell[other]))]
+            tests += [_p_text(welch_p(cell["options"], cell[other])), _logrank_text(cell["options"], cell[other])]
         rows.append([title, *(cell[m].median_text() for m in METHODS), *tests])
     return rows
 
@@ -705,7 +713,9 @@ def _significance_md(rows: list[list[str]]) -> str:
         "steps to the target over all trials, a trial that missed it censored at the steps it ran "
         '("> N": fewer than half reached it). Welch P: the bold rule\'s t-test over the trials that '
         "reached the target (n/a with fewer than two in either arm). Log-rank P: all trials, the "
-        "misses censored; it counts a miss as slower than every step it ran. Both two-sided.",
+        "misses censored; it counts a miss as slower than every step it ran ('none reached' where no trial "
+        "of either arm reached the target, so it has no event to count; n/a where an arm has not run). "
+        "Both two-sided.",
         SIGNIFICANCE_HEADER,
         rows,
     )
