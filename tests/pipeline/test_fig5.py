@@ -95,3 +95,65 @@ def test_fig5_smoke_multirun_then_report(runner, tmp_path) -> None:
         if "plan/mean_episode_reward" in k.data.metrics
     }
     assert [float(r["mean_reward"]) for r in rows] == [round(rewards[0], 4), round(rewards[100], 4)]
+
+
+def _planning_run(env: str, ta: int, tc: float, seed: int, status: str = "FINISHED") -> dict:
+    params = {"env.name": env, "thresholds.ta": ta, "thresholds.tc": tc, "seed": seed}
+    return {"params": params, "metrics": {"plan/mean_episode_reward": 1.0}, "status": status}
+
+
+def test_the_sweep_templates_jobs_are_their_params_expanded_as_hydra_does() -> None:
+    templates = fig5.sweep_templates("small", ROOT)
+    assert [t.stem for t in templates] == ["fig5_small_ta", "fig5_small_tc"]  # what make reproduce-fig5 runs
+    ta, tc = (fig5.sweep_jobs(t) for t in templates)
+    assert len(ta) == 3 * 4 * 3 and len(tc) == 3 * 3 * 3  # tasks x thresholds x range(3) seeds
+    assert ("pucks_stairs3", 400, 0.9, 2) in ta and ("pucks_component3", 100, 0.99, 0) in tc
+    assert len(set(ta) | set(tc)) == 54  # the cross (100, 0.9) is in both
+    # A template that sweeps no env runs its defaults' env.
+    (smoke,) = fig5.sweep_templates("smoke", ROOT)
+    assert fig5.sweep_jobs(smoke) == [("pucks_stack2", 0, 0.9, 0), ("pucks_stack2", 100, 0.9, 0)]
+
+
+def test_the_jobs_left_to_run_are_the_grid_without_a_finished_run_per_task_and_seed(tmp_path) -> None:
+    runs = [
+        _planning_run("pucks_stack3", 100, 0.9, 0),
+        _planning_run("pucks_stack3", 0, 0.9, 1, status="FAILED"),  # failed: still to run
+        _planning_run("pucks_stack2", 100, 0.9, 0),  # not in the small grid: no effect
+    ]
+    uri = make_store(tmp_path, "fig5-small", runs)
+    out = tmp_path / "out"
+    argv = ["--scale", "small", "--tracking-uri", uri, "--out", str(out)]
+    assert fig5.main([*argv, "--todo"]) == 0
+    assert not out.exists()  # a query: no outputs, no archive
+    assert fig5.main(argv) == 0
+    md = (out / "fig5.md").read_text()
+    assert "| pucks_stack3 | 100 | 0.9 | 1.0 | 0.0 | 1 |" in md
+    assert "Still to run: 53 of the 54 jobs of fig5_small_ta, fig5_small_tc" in md
+    assert "| pucks_stack3 | 0 | (0, 0.9), (100, 0.5), (100, 0.99), (200, 0.9), (400, 0.9) |" in md
+    assert "| pucks_stack3 | 1 | (0, 0.9), (100, 0.5), (100, 0.9)," in md
+    # per task and seed, then thresholds (a job's dataset is its task and seed's)
+    grid = [("pucks_stack3", 0, 0.9, 1), ("pucks_stack3", 400, 0.9, 0), ("pucks_component3", 0, 0.9, 0)]
+    assert fig5.jobs_to_run([], grid) == [grid[2], grid[1], grid[0]]
+
+
+def test_the_todo_printout_is_one_line_of_overrides_per_job(tmp_path, capsys) -> None:
+    uri = make_store(tmp_path, "fig5-smoke", [_planning_run("pucks_stack2", 0, 0.9, 0)])
+    assert fig5.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(tmp_path / "out"), "--todo"]) == 0
+    assert capsys.readouterr().out == "env=pucks_stack2 seed=0 thresholds.ta=100 thresholds.tc=0.9\n"
+    with pytest.raises(SystemExit):  # another experiment's grid is not the scale's templates
+        fig5.main(["--scale", "smoke", "--tracking-uri", uri, "--experiment", "fig5-smoke", "--todo"])
+
+
+def test_a_todo_line_composes_into_the_job_it_names() -> None:
+    from hydra import compose, initialize_config_dir
+
+    (line,) = fig5.todo_overrides([("pucks_stairs3", 100, 0.99, 2)])
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=["+sweep=fig5_small_tc", *line.split()])
+    assert (cfg.env.name, cfg.thresholds.ta, cfg.thresholds.tc, cfg.seed, cfg.scale.name) == (
+        "pucks_stairs3",
+        100,
+        0.99,
+        2,
+        "small",
+    )

@@ -4,23 +4,29 @@
     python -m opi_runner.reports.fig5 --scale small
 
 Reads the MLflow experiment ``fig5-<scale>`` and writes ``fig5.csv`` (every cell: mean and std
-over seeds) and ``fig5.png``: the paper's two panels per task, reward against T_a at one T_c and
-against T_c at one T_a (:func:`panel_cells` says which cells each panel plots).
+over seeds), ``fig5.md`` (the same as a table, then the jobs of the scale's sweep templates still
+to run) and ``fig5.png``: the paper's two panels per task, reward against T_a at one T_c and
+against T_c at one T_a (:func:`panel_cells` says which cells each panel plots). ``--todo`` prints
+the jobs still to run as run.py overrides and writes nothing.
 """
 
 from __future__ import annotations
 
 import csv
+import itertools
 import sys
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from opi_runner.pipeline.paths import project_root
+from opi_runner.reports.markdown import md_section, md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
+Job = tuple[str, int, float, int]  # (env, ta, tc, seed): one run of the grid
 
 
 #: The params that name one run of the grid (a task, a cell, a seed): its latest run counts.
@@ -39,6 +45,51 @@ def planning_runs(runs: Iterable[Run]) -> list[dict]:
         for r in runs
         if "plan/mean_episode_reward" in r.metrics
     ]
+
+
+def run_job(run: Run) -> Job:
+    """The grid job a run is: its (env, T_a, T_c, seed)."""
+    p = run.params
+    return p["env.name"], int(p["thresholds.ta"]), float(p["thresholds.tc"]), int(p["seed"])
+
+
+def sweep_templates(scale: str, root: Path) -> list[Path]:
+    """The scale's Figure 5 sweep templates, as ``make reproduce-fig5 SCALE=<scale>`` runs them:
+    ``multirun_templates/sweep/fig5_<scale>*.yaml``."""
+    return sorted((root / "multirun_templates" / "sweep").glob(f"fig5_{scale}*.yaml"))
+
+
+def sweep_jobs(template: Path) -> list[Job]:
+    """The jobs a Figure 5 sweep template runs: its sweeper params expanded by Hydra's override
+    grammar (``0,100``, ``range(3)``), the env from its defaults list where it sweeps none."""
+    import yaml
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    doc = yaml.safe_load(template.read_text())
+    params = dict(doc["hydra"]["sweeper"]["params"])
+    if "env" not in params:
+        (params["env"],) = [d["override /env"] for d in doc["defaults"] if isinstance(d, dict) and "override /env" in d]
+    overrides = OverridesParser.create().parse_overrides(
+        [f"{key}={params[key]}" for key in ("env", "thresholds.ta", "thresholds.tc", "seed")]
+    )
+    values = [
+        list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()] for o in overrides
+    ]
+    return [(env, int(ta), float(tc), int(seed)) for env, ta, tc, seed in itertools.product(*values)]
+
+
+def jobs_to_run(runs: Iterable[Run], grid: Iterable[Job]) -> list[Job]:
+    """The jobs of ``grid`` without a finished planning run among ``runs``, once each, per task
+    and seed (the order that shares a dataset: the first job of a (task, seed) collects it), then
+    by T_a and T_c."""
+    done = {run_job(r) for r in runs if "plan/mean_episode_reward" in r.metrics}
+    return sorted(set(grid) - done, key=lambda job: (job[0], job[3], job[1], job[2]))
+
+
+def todo_overrides(todo: Sequence[Job]) -> list[str]:
+    """One line of ``run.py`` overrides per job of :func:`jobs_to_run` (the ``+sweep=`` template
+    and the experiment are the caller's: ``make reproduce-fig5 OVERRIDES="<line>"`` adds both)."""
+    return [f"env={env} seed={seed} thresholds.ta={ta} thresholds.tc={tc}" for env, ta, tc, seed in todo]
 
 
 def grid_table(runs: Iterable[dict]) -> dict[tuple[str, int, float], tuple[float, float, int]]:
@@ -65,14 +116,32 @@ def panel_cells(cells: Cells) -> dict[str, tuple[float, list[tuple[int, float]]]
     }
 
 
-def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]], out: Path, scale: str) -> None:
-    """fig5.csv (every cell) and fig5.png (the two panels of every task)."""
+def write_outputs(
+    table: dict[tuple[str, int, float], tuple[float, float, int]],
+    out: Path,
+    scale: str,
+    todo: tuple[list[str], int, list[Job]] | None = None,
+) -> None:
+    """fig5.csv (every cell), fig5.md (the cells as a table; with ``todo``, the names of the
+    sweep templates, their number of jobs and :func:`jobs_to_run`'s list, what is left) and
+    fig5.png (the two panels of every task)."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "fig5.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["env", "ta", "tc", "mean_reward", "std", "seeds"])
         for (env, ta, tc), (mean, std, n) in table.items():
             writer.writerow([env, ta, tc, f"{mean:.4f}", f"{std:.4f}", n])
+    cells = [
+        [env, str(ta), str(tc), f"{mean:.1f}", f"{std:.1f}", str(n)] for (env, ta, tc), (mean, std, n) in table.items()
+    ]
+    (out / "fig5.md").write_text(
+        f"Figure 5 (scale={scale}): the planning reward of the quotient MDP (mean episode reward of "
+        "planning in it, of 10), mean and std over the seeds run, per task and thresholds.\n\n"
+        + md_table(
+            ["task", "T_a", "T_c", "planning reward", "std", "seeds"], ["| " + " | ".join(c) + " |" for c in cells]
+        )
+        + ("" if todo is None else _todo_md(*todo))
+    )
 
     import matplotlib
 
@@ -104,13 +173,48 @@ def write_outputs(table: dict[tuple[str, int, float], tuple[float, float, int]],
     plt.close(fig)
 
 
+def _todo_md(templates: list[str], jobs: int, todo: Sequence[Job]) -> str:
+    names = ", ".join(templates)
+    if not todo:
+        return f"\nNothing left to run: every one of the {jobs} jobs of {names} finished.\n"
+    groups: dict[tuple[str, int], list[str]] = defaultdict(list)
+    for env, ta, tc, seed in todo:
+        groups[env, seed].append(f"({ta}, {tc})")
+    return md_section(
+        f"Still to run: {len(todo)} of the {jobs} jobs of {names}, per task and seed (the first job run "
+        "collects its dataset; a cell that is a Table 1 source from the same snapshot is a stage cache hit). "
+        "`python -m opi_runner.reports.fig5 --todo` prints them as run.py overrides, one job per line.",
+        ["task", "seed", "cells (T_a, T_c)"],
+        [[env, str(seed), ", ".join(cells)] for (env, seed), cells in groups.items()],
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = report_parser(__doc__).parse_args(argv)
+    parser = report_parser(__doc__)
+    parser.add_argument(
+        "--todo",
+        action="store_true",
+        help="print the jobs of the scale's sweep templates still to run as run.py overrides, one per "
+        "line, and write nothing",
+    )
+    args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    runs = report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment))
-    table = grid_table(planning_runs(latest_per(runs, CELL_PARAMS)))
-    write_outputs(table, args.out, args.scale)
-    print(f"wrote {args.out}/fig5.csv and fig5.png ({len(table)} grid cells)")
+    # What is left is the scale's own grid: a report of another experiment (--experiment) has none.
+    templates = sweep_templates(args.scale, project_root()) if args.experiment is None else []
+    grid = [job for template in templates for job in sweep_jobs(template)]
+    runs = latest_per(
+        report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=not args.todo),
+        CELL_PARAMS,
+    )
+    if args.todo:
+        if not templates:
+            parser.error(f"--todo needs the scale's own experiment: no sweep templates for {experiment!r}")
+        print("\n".join(todo_overrides(jobs_to_run(runs, grid))))
+        return 0
+    table = grid_table(planning_runs(runs))
+    todo = ([t.stem for t in templates], len(set(grid)), jobs_to_run(runs, grid)) if templates else None
+    write_outputs(table, args.out, args.scale, todo)
+    print(f"wrote {args.out}/fig5.csv, fig5.md and fig5.png ({len(table)} grid cells)")
     return 0
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,7 +192,9 @@ def latest_per(runs: Sequence[Run], keys: Sequence[str] | Callable[[Run], Hashab
 
 def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
     """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
-    root = Path(os.environ.get("OPI_PROJECT_ROOT") or Path(__file__).resolve().parents[3])
+    from opi_runner.pipeline.paths import project_root  # here: pipeline.tracking imports this module
+
+    root = project_root()
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", choices=list(scales), default="small")
     parser.add_argument("--out", type=Path, default=root / "results")

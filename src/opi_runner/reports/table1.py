@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from opi_runner.reports.markdown import md_section, md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.config import TransferConfig
 
@@ -672,7 +673,7 @@ def write_tables(
         "or n is below the row's trials; '-' never; "
         "bold: Welch's t-test P < 0.1 against both baselines (the paper's rule); †: options sooner "
         "at the target than both baselines by the log-rank test over all trials, misses censored, P < 0.1.\n\n"
-        + _md_table(header, md)
+        + md_table(header, md)
         + _significance_md(significance)
         + ("" if sources is None else _sources_md(sources))
         + ("" if spans is None else _spans_md(spans))
@@ -696,19 +697,10 @@ def write_tables(
     return rows
 
 
-def _md_table(header: Sequence[str], lines: Sequence[str]) -> str:
-    return "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n" + "\n".join(lines) + "\n"
-
-
-def _md_section(caption: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    """A captioned markdown table of ``rows`` as it follows the main table in ``table1.md``."""
-    return f"\n{caption}\n\n" + _md_table(header, ["| " + " | ".join(row) + " |" for row in rows])
-
-
 def _significance_md(rows: list[list[str]]) -> str:
     if not rows:
         return ""
-    return _md_section(
+    return md_section(
         "Options against each baseline, per pair whose options ran. Median: the Kaplan-Meier median of the "
         "steps to the target over all trials, a trial that missed it censored at the steps it ran "
         '("> N": fewer than half reached it). Welch P: the bold rule\'s t-test over the trials that '
@@ -722,7 +714,7 @@ def _significance_md(rows: list[list[str]]) -> str:
 
 
 def _sources_md(sources: list[list[str]]) -> str:
-    return _md_section(
+    return md_section(
         "Source tasks: the source DQN's greedy success rate on its own task after collection "
         "(mean +- std over seeds), collection steps and rewarded transitions in its dataset (means), "
         "then its OPI partition: blocks, seeds on which OPI converged (the others stopped at the "
@@ -733,7 +725,7 @@ def _sources_md(sources: list[list[str]]) -> str:
 
 
 def _spans_md(spans: list[list[str]]) -> str:
-    return _md_section(
+    return md_section(
         "Runs behind the table: per commit and stretch of work, the first trial's start and the "
         "last one's end, the trials finished, and the hours their jobs ran (n jobs at a time: up to "
         "n times the wall hours).",
@@ -749,7 +741,7 @@ def _todo_md(trials: int, todo: Sequence[tuple[int, str, str]]) -> str:
     for seed, pair, method in todo:
         reads = "no source (baselines)" if method == "baseline" else SOURCES[pair]
         groups[reads, seed].append(f"{pair} {method}")
-    return _md_section(
+    return md_section(
         f"Still to run for {trials} trials per cell: {len(todo)} trials, per source task and seed "
         "(the first trial run builds the source: DQN collection and OPI; a baseline reads none, and one "
         f"counts in every pair into its target). `python -m opi_runner.reports.table1 --todo` prints "
