@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from opi_runner.pipeline.paths import project_root
-from opi_runner.reports.markdown import md_section, md_table
+from opi_runner.reports.markdown import md_section
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
@@ -134,14 +134,13 @@ def write_outputs(
     cells = [
         [env, str(ta), str(tc), f"{mean:.1f}", f"{std:.1f}", str(n)] for (env, ta, tc), (mean, std, n) in table.items()
     ]
-    (out / "fig5.md").write_text(
+    grid_md = md_section(
         f"Figure 5 (scale={scale}): the planning reward of the quotient MDP (mean episode reward of "
-        "planning in it, of 10), mean and std over the seeds run, per task and thresholds.\n\n"
-        + md_table(
-            ["task", "T_a", "T_c", "planning reward", "std", "seeds"], ["| " + " | ".join(c) + " |" for c in cells]
-        )
-        + ("" if todo is None else _todo_md(*todo))
+        "planning in it, of 10), mean and std over the seeds run, per task and thresholds.",
+        ["task", "T_a", "T_c", "planning reward", "std", "seeds"],
+        cells,
     )
+    (out / "fig5.md").write_text(grid_md.lstrip("\n") + ("" if todo is None else _todo_md(*todo)))
 
     import matplotlib
 
