@@ -124,6 +124,7 @@ def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
         run("aaaaaaa", 100.0, 100.5, 1800),
         run("aaaaaaa", 100.25, 101.0, 2700),  # overlaps: two jobs at a time
         run("bbbbbbb", 101.0, 101.5, 1800),
+        run("bbbbbbb", 102.25, 102.5, 900),  # 45 minutes idle (between sessions): a new stretch
         run("aaaaaaa", 103.0, 103.5, 1800),  # 2 h after aaaaaaa's last end: a new stretch
     ]
     out = tmp_path / "results"
@@ -133,8 +134,9 @@ def test_the_runs_table_gives_each_commits_stretches_of_work(tmp_path) -> None:
         table1.RUNS_HEADER,
         ["aaaaaaa", "X (avx512f)", "1970-01-05 04:00", "1970-01-05 05:00", "1.00", "2", "1.25"],
         ["bbbbbbb", "X (avx512f)", "1970-01-05 05:00", "1970-01-05 05:30", "0.50", "1", "0.50"],
+        ["bbbbbbb", "X (avx512f)", "1970-01-05 06:15", "1970-01-05 06:30", "0.25", "1", "0.25"],
         ["aaaaaaa", "X (avx512f)", "1970-01-05 07:00", "1970-01-05 07:30", "0.50", "1", "0.50"],
-        ["total", "", "", "", "2.00", "4", "2.25"],
+        ["total", "", "", "", "2.25", "5", "2.50"],
     ]
     md = (out / "table1.md").read_text()
     assert "| aaaaaaa | X (avx512f) | 1970-01-05 04:00 | 1970-01-05 05:00 | 1.00 | 2 | 1.25 |" in md
