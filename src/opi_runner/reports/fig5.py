@@ -21,9 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.pipeline.paths import project_root
 from opi_runner.reports.markdown import md_section
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, latest_per, parsed_archive, project_dir, report_parser, report_runs
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
 Job = tuple[str, int, float, int]  # (env, ta, tc, seed): one run of the grid
@@ -59,22 +58,25 @@ def sweep_templates(scale: str, root: Path) -> list[Path]:
     return sorted((root / "multirun_templates" / "sweep").glob(f"fig5_{scale}*.yaml"))
 
 
+def sweep_values(text: object) -> list[str]:
+    """The values of one sweeper param as the templates write them: ``range(stop)``,
+    ``range(start, stop[, step])`` or a comma list (a single value too)."""
+    text = str(text).strip()
+    if text.startswith("range(") and text.endswith(")"):
+        return [str(v) for v in range(*(int(a) for a in text[len("range(") : -1].split(",")))]
+    return [v.strip() for v in text.split(",")]
+
+
 def sweep_jobs(template: Path) -> list[Job]:
-    """The jobs a Figure 5 sweep template runs: its sweeper params expanded by Hydra's override
-    grammar (``0,100``, ``range(3)``), the env from its defaults list where it sweeps none."""
+    """The jobs a Figure 5 sweep template runs: its sweeper params expanded (:func:`sweep_values`),
+    the env from its defaults list where it sweeps none."""
     import yaml
-    from hydra.core.override_parser.overrides_parser import OverridesParser
 
     doc = yaml.safe_load(template.read_text())
     params = dict(doc["hydra"]["sweeper"]["params"])
     if "env" not in params:
         (params["env"],) = [d["override /env"] for d in doc["defaults"] if isinstance(d, dict) and "override /env" in d]
-    overrides = OverridesParser.create().parse_overrides(
-        [f"{key}={params[key]}" for key in ("env", "thresholds.ta", "thresholds.tc", "seed")]
-    )
-    values = [
-        list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()] for o in overrides
-    ]
+    values = [sweep_values(params[key]) for key in ("env", "thresholds.ta", "thresholds.tc", "seed")]
     return [(env, int(ta), float(tc), int(seed)) for env, ta, tc, seed in itertools.product(*values)]
 
 
@@ -199,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
     # What is left is the scale's own grid: a report of another experiment (--experiment) has none.
-    templates = sweep_templates(args.scale, project_root()) if args.experiment is None else []
+    templates = sweep_templates(args.scale, project_dir()) if args.experiment is None else []
     grid = [job for template in templates for job in sweep_jobs(template)]
     runs = latest_per(
         report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=not args.todo),
