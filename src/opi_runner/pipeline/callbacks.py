@@ -16,7 +16,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from opi_runner.pipeline import tracking
-from opi_runner.pipeline.paths import project_root
+from opi_runner.project import project_root
 
 log = logging.getLogger(__name__)
 

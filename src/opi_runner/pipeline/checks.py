@@ -18,8 +18,8 @@ import gymnasium as gym
 from omegaconf import DictConfig
 
 from opi_runner.pipeline import schema
-from opi_runner.pipeline.paths import project_root
 from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.project import project_root
 
 # Tracking stores MLflow opens by URI scheme ("" is a plain path: a file store).
 _TRACKING_SCHEMES = ("sqlite", "file", "", "http", "https", "postgresql", "mysql", "mssql", "databricks")

@@ -82,7 +82,7 @@ def compose_checked(overrides: Sequence[str]) -> RunConfig:
     from omegaconf.errors import OmegaConfBaseException
 
     from opi_runner.pipeline.checks import load_config
-    from opi_runner.pipeline.paths import project_root
+    from opi_runner.project import project_root
 
     with initialize_config_dir(config_dir=str(project_root() / "conf"), version_base="1.3"):
         try:

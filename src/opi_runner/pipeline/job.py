@@ -14,8 +14,8 @@ from omegaconf import DictConfig, OmegaConf
 from opi_runner.pipeline import sweep, tracking
 from opi_runner.pipeline.cache import StageCache
 from opi_runner.pipeline.checks import ERROR_TAG, WARNING_TAG, load_config, preflight, result_warnings
-from opi_runner.pipeline.paths import project_root
 from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.project import project_root
 
 log = logging.getLogger("opi_runner")
 
@@ -176,7 +176,7 @@ def _label(name: str) -> str:
 
 def _ui_hint(uri: str) -> str:
     """How to open the UI over this store."""
-    from opi_runner.pipeline.paths import project_root
+    from opi_runner.project import project_root
 
     if uri == f"sqlite:///{project_root() / 'mlflow.db'}":
         return "make ui"

@@ -1,20 +1,10 @@
-"""Where the project lives: the root holds conf/, mlflow.db, mlruns/ and the stage cache."""
+"""The configs' own resolvers (``${project_root:}`` and the rest), registered where configs resolve."""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 from omegaconf import OmegaConf
 
-ROOT_ENV = "OPI_PROJECT_ROOT"
-
-
-def project_root() -> Path:
-    """``$OPI_PROJECT_ROOT`` (set by run.py for its workers), else the checkout this package is in."""
-    if ROOT_ENV in os.environ:
-        return Path(os.environ[ROOT_ENV])
-    return Path(__file__).resolve().parents[3]
+from opi_runner.project import project_root
 
 
 def register_resolvers() -> None:

@@ -312,7 +312,7 @@ class OpiSweeper(Sweeper):
     def _run(self, points: list[GridPoint], varying: list[str], sweep_dir: Path) -> Any:
         from opi_runner.pipeline import liveness, tracking
         from opi_runner.pipeline.cache import StageCache
-        from opi_runner.pipeline.paths import project_root
+        from opi_runner.project import project_root
 
         assert self.config is not None and self.launcher is not None
         t = self.config.tracking

@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from opi_runner.project import project_root
 from opi_runner.reports.markdown import md_section
-from opi_runner.reports.store import Run, latest_per, parsed_archive, project_dir, report_parser, report_runs
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
 Job = tuple[str, int, float, int]  # (env, ta, tc, seed): one run of the grid
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
     # What is left is the scale's own grid: a report of another experiment (--experiment) has none.
-    templates = sweep_templates(args.scale, project_dir()) if args.experiment is None else []
+    templates = sweep_templates(args.scale, project_root()) if args.experiment is None else []
     grid = [job for template in templates for job in sweep_jobs(template)]
     runs = latest_per(
         report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=not args.todo),

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from opi_runner.project import project_root
 
 _READY: set[str] = set()
 #: The prefixes of the tags a job sets itself (pipeline.job), which the records keep.
@@ -191,14 +192,9 @@ def latest_per(runs: Sequence[Run], keys: Sequence[str] | Callable[[Run], Hashab
     return sorted(latest.values(), key=lambda r: r.start_time)
 
 
-def project_dir() -> Path:
-    """The checkout the reports read and write: ``$OPI_PROJECT_ROOT``, else the one this package is in."""
-    return Path(os.environ.get("OPI_PROJECT_ROOT") or Path(__file__).resolve().parents[3])
-
-
 def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
     """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
-    root = project_dir()
+    root = project_root()
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", choices=list(scales), default="small")
     parser.add_argument("--out", type=Path, default=root / "results")
