@@ -28,7 +28,7 @@ def test_pipeline_and_reports_use_it() -> None:
     """One definition: the config resolver and the reports' default paths come from it."""
     from omegaconf import OmegaConf
 
-    from opi_runner.pipeline.paths import register_resolvers
+    from opi_runner.pipeline.resolvers import register_resolvers
     from opi_runner.reports.store import report_parser
 
     register_resolvers()

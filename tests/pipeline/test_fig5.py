@@ -109,8 +109,8 @@ def test_the_sweep_templates_jobs_are_their_params_expanded_as_hydra_does() -> N
     assert len(ta) == 3 * 4 * 3 and len(tc) == 3 * 3 * 3  # tasks x thresholds x range(3) seeds
     assert ("pucks_stairs3", 400, 0.9, 2) in ta and ("pucks_component3", 100, 0.99, 0) in tc
     assert len(set(ta) | set(tc)) == 54  # the cross (100, 0.9) is in both
-    # A template that sweeps no env runs its defaults' env.
     assert fig5.sweep_values("range(1, 7, 2)") == ["1", "3", "5"] and fig5.sweep_values(0.9) == ["0.9"]
+    # A template that sweeps no env runs its defaults' env.
     (smoke,) = fig5.sweep_templates("smoke", ROOT)
     assert fig5.sweep_jobs(smoke) == [("pucks_stack2", 0, 0.9, 0), ("pucks_stack2", 100, 0.9, 0)]
 

@@ -541,12 +541,14 @@ RUNS_HEADER = ["commit", "cpu", "from (UTC)", "to (UTC)", "wall hours", "trials"
 
 def run_spans(runs: Iterable[Run], gap_hours: float = 0.5) -> list[list[str]]:
     """Where the table's trials come from: one row per commit (``git.commit``) and stretch of
-    work on it, with the CPUs that ran it (``opi.cpu``: a trial is reproducible on its kind), a
-    stretch being runs each started within ``gap_hours`` of the end of the one before (one job
-    follows another within seconds, and a job that waits for a source another builds has started:
-    a longer gap is the machine idle, between sessions, which is no wall time of the table): the commit, the first start and last end, the wall hours between them, the trials
-    and the hours their jobs ran (``job/seconds``: a trial re-logged from the stage cache takes
-    seconds). Oldest first, then (for several stretches) their total: the table's wall time.
+    work on it, with the CPUs that ran it (``opi.cpu``: a trial is reproducible on its kind): the
+    commit, the first start and last end, the wall hours between them, the trials and the hours
+    their jobs ran (``job/seconds``: a trial re-logged from the stage cache takes seconds). Oldest
+    first, then (for several stretches) their total: the table's wall time.
+
+    A stretch is runs each started within ``gap_hours`` of the end of the one before: one job
+    follows another within seconds (a job waiting for a source another builds has started), so a
+    longer gap is the machine idle between sessions, which is no wall time of the table.
     Stretches of different commits may overlap (two sweeps at once); the total adds them up."""
     import time
 
