@@ -152,7 +152,14 @@ def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() 
 
 
 COMMITTED = {
-    "table1-small": ("table1.md", "table1.csv", "table1_significance.csv", "table1_sources.csv", "table1_runs.csv"),
+    "table1-small": (
+        "table1.md",
+        "table1.csv",
+        "table1_significance.csv",
+        "table1_sources.csv",
+        "table1_quotients.csv",
+        "table1_runs.csv",
+    ),
     "fig5-small": ("fig5.csv", "fig5.md"),
 }
 

@@ -628,3 +628,36 @@ def test_a_transfer_job_runs_the_source_stages_its_method_reads(method, extra, r
     from opi_runner.pipeline.stages import stage_plan
 
     assert stage_plan(_table1_job("stack2_to_stack3", method, *extra)) == (run, need)
+
+
+def test_report_splits_options_trials_by_whether_their_source_partition_converged(tmp_path) -> None:
+    """table1_quotients.csv: per source task, the options trials built from a converged
+    partition and from a capped one (reached / trials), and Fisher's exact P of the two; runs
+    without a partition (share-weights, baselines) count nowhere."""
+
+    def partition(converged):
+        return {"metrics": {"partition/converged": converged, "partition/num_blocks": 3 if converged else 10}}
+
+    hit, miss = [1, 1], [0, 0]  # two episodes, 80% of a 2-episode window met or not
+    runs = [
+        _transfer_run("stack2_to_stack3", "options", 0, hit, 20, True, collect=partition(1.0)),
+        _transfer_run("stack2_to_stairs3", "options", 0, hit, 20, True, collect=partition(1.0)),
+        _transfer_run("stack2_to_stack3", "options", 1, hit, 20, True, collect=partition(1.0)),
+        _transfer_run("stack2_to_stairs3", "options", 1, miss, 20, collect=partition(1.0)),
+        _transfer_run("stack2_to_stack3", "options", 2, miss, 20, collect=partition(0.0)),
+        _transfer_run("stack2_to_stairs3", "options", 2, miss, 20, collect=partition(0.0)),
+        _transfer_run("stack2_to_stairs3", "share_weights", 2, hit, 20, True),
+        _transfer_run("stairs3_to_stack3", "options", 0, hit, 20, True, source="pucks_stairs3", collect=partition(0.0)),
+        _transfer_run("stairs3_to_stack3", "baseline", 1, hit, 20, True, source="pucks_stairs3"),
+    ]
+    uri = make_store(tmp_path, "table1-smoke", runs)
+    out = tmp_path / "out"
+    assert table1.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(out)]) == 0
+    rows = list(csv.reader(open(out / "table1_quotients.csv")))
+    # stack 2: converged 3 of 4 reached, capped 0 of 2; Fisher's P of [[3, 1], [0, 2]] is 0.4
+    assert rows == [
+        table1.QUOTIENT_HEADER,
+        ["pucks_stack2", "6", "3/4", "0/2", "0.40"],
+        ["pucks_stairs3", "1", "0/0", "1/1", "n/a"],
+    ]
+    assert "| pucks_stack2 | 6 | 3/4 | 0/2 | 0.40 |" in (out / "table1.md").read_text()

@@ -11,7 +11,9 @@ dagger where the log-rank test over all trials does with options sooner, and the
 beside ours. Beside the table: ``table1_significance.csv`` (also in
 ``table1.md``), options against each baseline by Welch's test and by a log-rank test that counts
 the trials that missed the target (:func:`significance_rows`), ``table1_sources.csv`` (also in ``table1.md``),
-the source tasks' DQNs (:func:`source_rows`), ``table1_runs.csv`` (also in ``table1.md``), the
+the source tasks' DQNs and partitions (:func:`source_rows`), ``table1_quotients.csv`` (also in
+``table1.md``), the options trials by whether their source's partition converged
+(:func:`quotient_rows`), ``table1_runs.csv`` (also in ``table1.md``), the
 commits and hours the trials ran (:func:`run_spans`), and the learning curves of every pair,
 ``table1_curves/<pair>.png`` and the overview ``table1_curves.png`` (:func:`pair_curves`).
 """
@@ -536,6 +538,38 @@ def source_rows(runs: Iterable[Run]) -> list[list[str]]:
     return rows
 
 
+QUOTIENT_HEADER = ["source", "options trials", "converged quotients", "capped quotients", "Fisher P"]
+
+
+def quotient_rows(runs: Iterable[Run]) -> list[list[str]]:
+    """Per source task, its finished options trials split by the OPI partition they were built
+    from: converged (``partition/converged``) or stopped at the block cap. Each group as "reached
+    / trials" (reached: 80% at the target), then the two-sided P of Fisher's exact test
+    (:func:`scipy.stats.fisher_exact`) of reaching it against the partition's convergence, "n/a"
+    where a group is empty. Within a source task every seed runs the same pairs, so once its rows
+    are complete the two groups share one mix of targets; across source tasks they do not, and
+    the table pools nothing. Runs that logged no partition (share-weights, baselines) are left out."""
+    from scipy.stats import fisher_exact
+
+    # per source: rows converged / capped, columns reached / missed
+    counts: dict[str, np.ndarray] = defaultdict(lambda: np.zeros((2, 2), dtype=int))
+    for r in runs:
+        if r.params.get("transfer.method") != "options" or "transfer/num_timesteps" not in r.metrics:
+            continue
+        if "partition/converged" not in r.metrics:
+            continue
+        capped = 0 if r.metrics["partition/converged"] else 1
+        missed = 0 if math.isfinite(r.metrics.get("transfer/steps_to_80pct", math.nan)) else 1
+        counts[r.params.get("env.name", "?")][capped, missed] += 1
+    rows = []
+    for source in sorted(counts):
+        table = counts[source]
+        p = float(fisher_exact(table).pvalue) if table[0].sum() and table[1].sum() else None
+        groups = [f"{table[g, 0]}/{table[g].sum()}" for g in (0, 1)]
+        rows.append([source, str(table.sum()), *groups, _p_text(p)])
+    return rows
+
+
 RUNS_HEADER = ["commit", "cpu", "from (UTC)", "to (UTC)", "wall hours", "trials", "job hours"]
 
 
@@ -633,9 +667,11 @@ def write_tables(
     metric: str = ">= 80% of a 50-episode window",
     spans: list[list[str]] | None = None,
     todo: tuple[int, list[tuple[int, str, str]]] | None = None,
+    quotients: list[list[str]] | None = None,
 ) -> list[list[str]]:
     """Write table1.md/.csv/.tex (rows in the paper's order) and return the csv rows; with
     ``sources`` (:func:`source_rows`) also table1_sources.csv and its table in table1.md, with
+    ``quotients`` (:func:`quotient_rows`) table1_quotients.csv and its table in table1.md, with
     ``spans`` (:func:`run_spans`) table1_runs.csv and its table in table1.md, with ``todo``
     (the trials per cell and :func:`trials_to_run`'s list) what is left to run in table1.md.
     ``metric`` says in the caption what the steps count to (:func:`metric_text`)."""
@@ -680,12 +716,14 @@ def write_tables(
         + md_table(header, md)
         + _significance_md(significance)
         + ("" if sources is None else _sources_md(sources))
+        + ("" if quotients is None else _quotients_md(quotients))
         + ("" if spans is None else _spans_md(spans))
         + ("" if todo is None else _todo_md(*todo))
     )
     for name, head, body in (
         ("table1_significance.csv", SIGNIFICANCE_HEADER, significance),
         ("table1_sources.csv", SOURCE_HEADER, sources),
+        ("table1_quotients.csv", QUOTIENT_HEADER, quotients),
         ("table1_runs.csv", RUNS_HEADER, spans),
     ):
         if body is not None:
@@ -725,6 +763,16 @@ def _sources_md(sources: list[list[str]]) -> str:
         "block cap), ARI against the ground truth, and the planning reward of its quotient MDP.",
         SOURCE_HEADER,
         sources,
+    )
+
+
+def _quotients_md(quotients: list[list[str]]) -> str:
+    return md_section(
+        "Options trials by their source's OPI partition: per source task, the trials built from a "
+        "partition that converged and from one that stopped at the block cap, each as reached the "
+        "target / trials, and Fisher's exact P (two-sided) of the two rates.",
+        QUOTIENT_HEADER,
+        quotients,
     )
 
 
@@ -793,12 +841,13 @@ def main(argv: list[str] | None = None) -> int:
         metric_text(curves),
         run_spans(runs),
         (trials, trials_to_run(runs, trials)),
+        quotient_rows(runs),
     )
     pictures = write_curves(curves, args.out, args.scale)
     print((args.out / "table1.md").read_text())
     print(
         f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_significance.csv, "
-        "table1_sources.csv, table1_runs.csv, "
+        "table1_sources.csv, table1_quotients.csv, table1_runs.csv, "
         f"table1_curves.png and {len(pictures) - 1} pair figures in table1_curves/"
         + ("" if archive is None else f"; the runs behind them: {archive}")
     )
