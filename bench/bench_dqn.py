@@ -1,6 +1,6 @@
 """DQN update and step throughput, this tree against a baseline commit in the same run (SPEC 8).
 
-Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D]``
+Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D] [--compile MODE]``
 or ``python bench/bench_dqn.py --profile [--only NAME] [--updates N]`` (where an update's time goes, per op).
 
 For each scale and each of ``--rounds`` rounds, a fresh subprocess per implementation (the
@@ -12,6 +12,11 @@ that the load of a shared machine falls on both alike. Each subprocess runs
   target pass, backward, clipping, optimizer, replay sampling);
 * **step**: ``model.learn(N)`` continued, one env step with action selection and one update
   each (the paper's setting, what a transfer trial does per step).
+
+``--compile MODE`` adds a third subprocess per round: this tree with both Q-networks wrapped in
+``torch.compile(mode=MODE)`` ("default", "max-autotune-no-cudagraphs", ...), compiled during the
+warm-up (training's batch of 32 and acting's batch of one), and its speed-up over the eager
+current tree ("compile x").
 
 The table gives medians over rounds, by wall clock and by process CPU time (on a busy machine
 the CPU figure is the one to compare), the speed-up of this tree over the baseline, and the load
@@ -112,8 +117,9 @@ def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
     return config.network_layers(), env_kwargs["num_cells"] * env_kwargs["cell_size"]
 
 
-def worker(name: str, updates: int, steps: int, device: str = "cpu") -> dict[str, float]:
-    """One measurement with whatever ``opi_runner`` is importable; milliseconds per update/step."""
+def worker(name: str, updates: int, steps: int, device: str = "cpu", compile_mode: str = "") -> dict[str, float]:
+    """One measurement with whatever ``opi_runner`` is importable; milliseconds per update/step.
+    With ``compile_mode``, the online and target networks run through ``torch.compile``."""
     import torch as th
 
     from opi_runner.dqn import DQNConfig, collect_with_dqn
@@ -122,9 +128,15 @@ def worker(name: str, updates: int, steps: int, device: str = "cpu") -> dict[str
     env_kwargs, network = scale_settings(name)
     config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam", **network)
     _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device=device)
+    if compile_mode:
+        # The FCN inside each SB3 wrapper: training and action selection both go through it.
+        for q_values in (model.q_net, model.q_net_target):
+            q_values.fcn = th.compile(q_values.fcn, mode=compile_mode)
     # GPU kernels run asynchronously: a timing ends when the device is done.
     sync = th.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     model.train(gradient_steps=5, batch_size=32)  # warm-up: oneDNN (or cuDNN) picks its kernels
+    if compile_mode:  # and torch.compile compiles the acting network's batch of one
+        model.learn(5, reset_num_timesteps=False, log_interval=None)
     sync()
     update_wall, update_cpu = _timed(lambda: (model.train(gradient_steps=updates, batch_size=32), sync()))
     step_wall, step_cpu = _timed(lambda: (model.learn(steps, reset_num_timesteps=False, log_interval=None), sync()))
@@ -169,7 +181,7 @@ def extract_baseline(rev: str, into: Path) -> Path:
     return into / "src"
 
 
-def run_worker(src: Path, name: str, updates: int, steps: int, device: str) -> dict[str, float]:
+def run_worker(src: Path, name: str, updates: int, steps: int, device: str, compile_mode: str = "") -> dict[str, float]:
     env = dict(
         os.environ,
         PYTHONPATH=os.pathsep.join(filter(None, [str(src), os.environ.get("PYTHONPATH")])),
@@ -186,6 +198,8 @@ def run_worker(src: Path, name: str, updates: int, steps: int, device: str) -> d
         str(steps),
         "--device",
         device,
+        "--compile",
+        compile_mode,
     ]
     out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -202,6 +216,9 @@ def main() -> None:
     parser.add_argument(
         "--profile", action="store_true", help="this tree's update per op (torch.profiler), no timing rounds"
     )
+    parser.add_argument(
+        "--compile", default="", metavar="MODE", help="also time this tree under torch.compile(mode=MODE)"
+    )
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.profile:
@@ -209,7 +226,7 @@ def main() -> None:
             profile(name, args.updates)
         return
     if args.worker:
-        print(json.dumps(worker(args.worker, args.updates, args.steps, args.device)))
+        print(json.dumps(worker(args.worker, args.updates, args.steps, args.device, args.compile)))
         return
 
     import torch as th
@@ -223,18 +240,22 @@ def main() -> None:
         f"torch {th.__version__}, 1 thread, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {device_name}, "
         f"load average {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f}; baseline {args.baseline or 'none'}, "
         f"{args.rounds} alternating rounds of {args.updates} updates and {args.steps} steps"
+        + (f"; compiled: torch.compile(mode={args.compile!r})" if args.compile else "")
     )
     head = f"{'scale':<18} {'':<9} {'update ms':>9} {'(cpu)':>7} {'updates/s':>9} {'step ms':>8} {'(cpu)':>7} {'steps/s':>8}"
     print(head)
     with tempfile.TemporaryDirectory() as tmp:
-        sources = {"current": ROOT / "src"}
+        # kind -> (src folder, torch.compile mode)
+        sources = {"current": (ROOT / "src", "")}
         if args.baseline:
-            sources = {"baseline": extract_baseline(args.baseline, Path(tmp)), **sources}
+            sources = {"baseline": (extract_baseline(args.baseline, Path(tmp)), ""), **sources}
+        if args.compile:
+            sources["compiled"] = (ROOT / "src", args.compile)
         for name in names:
             runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in sources}
             for _ in range(args.rounds):
-                for kind, src in sources.items():
-                    runs[kind].append(run_worker(src, name, args.updates, args.steps, args.device))
+                for kind, (src, mode) in sources.items():
+                    runs[kind].append(run_worker(src, name, args.updates, args.steps, args.device, mode))
             medians = {kind: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for kind, rs in runs.items()}
             for kind, m in medians.items():
                 print(
@@ -246,14 +267,17 @@ def main() -> None:
                 f"{name:<18} {'GFLOP/s':<9} of the update's {gflop:.2f} GFLOP of convolutions: "
                 + ", ".join(f"{kind} {gflop / (m['update_ms'] / 1e3):.0f}" for kind, m in medians.items())
             )
-            if "baseline" not in medians:
-                continue
-            old, new = medians["baseline"], medians["current"]
-            print(
-                f"{name:<18} {'speed-up':<9} {old['update_ms'] / new['update_ms']:>9.2f} "
-                f"{old['update_cpu_ms'] / new['update_cpu_ms']:>7.2f} {'':>9} {old['step_ms'] / new['step_ms']:>8.2f} "
-                f"{old['step_cpu_ms'] / new['step_cpu_ms']:>7.2f}"
-            )
+            # (label, slower, faster): the baseline against this tree, this tree against compiled
+            ratios = [("speed-up", "baseline", "current"), ("compile x", "current", "compiled")]
+            for label, before, after in ratios:
+                if before not in medians or after not in medians:
+                    continue
+                old, new = medians[before], medians[after]
+                print(
+                    f"{name:<18} {label:<9} {old['update_ms'] / new['update_ms']:>9.2f} "
+                    f"{old['update_cpu_ms'] / new['update_cpu_ms']:>7.2f} {'':>9} {old['step_ms'] / new['step_ms']:>8.2f} "
+                    f"{old['step_cpu_ms'] / new['step_cpu_ms']:>7.2f}"
+                )
     load_after = os.getloadavg()
     print("update: DQN.train on a batch of 32; step: DQN.learn, act + env step + one update; medians over rounds.")
     print(f"compute ceiling: a 2048^2 fp32 matrix product on one thread runs at {gemm_gflops(args.device):.0f} GFLOP/s")
