@@ -1,0 +1,203 @@
+"""Learned blocks against the ground truth: which of the task's action types each OPI block holds.
+
+    python -m opi_runner.reports.blocks --scale small    # results/blocks_fig5-small.md
+    python -m opi_runner.reports.blocks --experiment table1-small --env pucks_stack3
+
+For each finished run of the experiment (``fig5-<scale>`` unless ``--experiment`` names another;
+the latest run per task, cell and seed) whose transitions carry ground-truth labels (the stack
+tasks: :func:`opi_runner.envs.pucks_world.label_names`), the partition and the dataset come from
+the stage cache entries the run's tags name (``opi.cache.partition``, ``opi.cache.collect``): in
+the project's stage cache, the stage cache of the frozen snapshot of the run's commit
+(``scripts/frozen.sh``), or a ``--cache-dir``. The report writes, per run, the contingency table
+of action type (rows) against learned block (columns; the rewarded blocks marked) and the blocks
+that mix action types: a column with two action types is a merge, an action type in two columns
+a split. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
+with no table at all (e.g. a fresh clone, which has no stage cache) nothing is written.
+"""
+
+from __future__ import annotations
+
+import ast
+import pickle
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from opi_runner.project import project_root
+from opi_runner.reports.markdown import md_table
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+
+#: The params that name one run of a grid; its latest run counts (as in the Figure 5 report).
+RUN_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
+#: A block mixes action types when its second largest one holds at least this share of it.
+MIX_SHARE = 0.1
+
+
+def contingency(block_labels: np.ndarray, reference: np.ndarray, num_types: int) -> np.ndarray:
+    """``(num_types, K)`` counts of transitions per ground-truth action type and learned block
+    (blocks ``0..K-1``, ``K`` the largest label + 1, so an empty block keeps its column)."""
+    blocks = np.asarray(block_labels, dtype=np.int64).reshape(-1)
+    types = np.asarray(reference, dtype=np.int64).reshape(-1)
+    if blocks.shape != types.shape:
+        raise ValueError(f"{blocks.size} block labels but {types.size} ground-truth labels")
+    if types.size and (types.min() < 0 or types.max() >= num_types):
+        raise ValueError(f"ground-truth labels must be in [0, {num_types}), got {types.min()}..{types.max()}")
+    table = np.zeros((num_types, int(blocks.max()) + 1 if blocks.size else 0), dtype=np.int64)
+    np.add.at(table, (types, blocks), 1)
+    return table
+
+
+def mixed_blocks(table: np.ndarray, names: Sequence[str], share: float = MIX_SHARE) -> list[str]:
+    """Each block whose second largest action type holds at least ``share`` of it, as
+    "block k: type (count), type (count), ..." with every type of >= ``share``, largest first."""
+    lines = []
+    for block in range(table.shape[1]):
+        column = table[:, block]
+        total = column.sum()
+        order = np.argsort(-column, kind="stable")
+        kept = [t for t in order if total and column[t] >= share * total]
+        if len(kept) >= 2:
+            lines.append(f"block {block}: " + ", ".join(f"{names[t]} ({column[t]})" for t in kept))
+    return lines
+
+
+def table_md(table: np.ndarray, names: Sequence[str], block_rewards: Sequence[float]) -> str:
+    """The contingency table as markdown: one row per action type seen, one column per block."""
+    header = ["action type"] + [
+        f"block {k}" + (f" (r = {block_rewards[k]:g})" if block_rewards[k] else "") for k in range(table.shape[1])
+    ]
+    lines = ["| " + " | ".join([names[t], *map(str, row)]) + " |" for t, row in enumerate(table) if row.any()]
+    return md_table(header, lines)
+
+
+def _param_value(text: str) -> Any:
+    """A logged param back as the Python value it was (``'28'`` -> 28, ``'None'`` -> None)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def task_label_names(run: Run) -> tuple[str, ...] | None:
+    """The ground-truth label names of the run's env (None: its task has none), from the env
+    its params build."""
+    import gymnasium as gym
+
+    import opi_runner.envs  # noqa: F401  (registers the envs)
+
+    prefix = "env.kwargs."
+    kwargs = {k[len(prefix) :]: _param_value(v) for k, v in run.params.items() if k.startswith(prefix)}
+    env = gym.make(run.params["env.id"], **kwargs)
+    try:
+        return getattr(env.unwrapped, "label_names", None)
+    finally:
+        env.close()
+
+
+def cache_roots(run: Run, root: Path, extra: Sequence[Path] = ()) -> list[Path]:
+    """Where the run's stage cache entries may be: ``extra``, the project's stage cache, and
+    that of the frozen snapshot of the run's commit."""
+    commit = run.tags.get("git.commit", "")
+    roots = [*extra, root / ".cache" / "stages"]
+    if commit:
+        roots.append(root / ".cache" / "snapshots" / commit[:12] / ".cache" / "stages")
+    return roots
+
+
+def _entry(key: str, roots: Sequence[Path], name: str) -> Path | None:
+    return next((r / key / name for r in roots if key and (r / key / name).is_file()), None)
+
+
+def run_section(run: Run, roots: Sequence[Path]) -> tuple[str | None, str]:
+    """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``."""
+    from opi_runner.experience import TransitionStore
+
+    partition = _entry(run.tags.get("opi.cache.partition", ""), roots, "partition.pkl")
+    dataset = _entry(run.tags.get("opi.cache.collect", ""), roots, "dataset.npz")
+    if partition is None or dataset is None:
+        return None, "its stage cache entries are not in " + ", ".join(map(str, roots))
+    names = task_label_names(run)
+    if names is None:
+        return None, "its task has no ground-truth labels"
+    labels = TransitionStore.load(dataset).labels
+    if labels is None or (labels < 0).any():
+        return None, "its dataset has no ground-truth labels"
+    with open(partition, "rb") as fh:
+        result = pickle.load(fh)
+    table = contingency(result.block_labels, labels, len(names))
+    m, p = run.metrics, run.params
+    title = (
+        f"#### {p['env.name']}, seed {p['seed']}, T_a = {p['thresholds.ta']}, T_c = {p['thresholds.tc']}: "
+        f"{result.num_blocks} blocks, {result.stop_reason}; planning reward {m.get('plan/mean_episode_reward', float('nan')):.1f}"
+    )
+    mixed = mixed_blocks(table, names)
+    notes = "\n".join(f"- {line}" for line in mixed) if mixed else "- no block mixes action types"
+    return f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes}\n", ""
+
+
+def _order(run: Run) -> tuple:
+    p = run.params
+    return (
+        p.get("env.name", ""),
+        int(p.get("thresholds.ta", 0)),
+        float(p.get("thresholds.tc", 0)),
+        int(p.get("seed", 0)),
+    )
+
+
+def report(runs: Iterable[Run], roots_of, env: str | None = None) -> tuple[str, int]:
+    """The report's markdown for ``runs`` (of ``env`` only, if given) and how many had a table;
+    ``roots_of(run)`` gives the cache roots to search (:func:`cache_roots`)."""
+    sections, skipped = [], []
+    for run in sorted(runs, key=_order):
+        if "env.id" not in run.params or (env and run.params.get("env.name") != env):
+            continue
+        section, why = run_section(run, roots_of(run))
+        if section is None:
+            p = run.params
+            skipped.append(
+                f"- {p['env.name']} seed {p.get('seed')} T_a {p.get('thresholds.ta')} T_c {p.get('thresholds.tc')}: {why}"
+            )
+        else:
+            sections.append(section)
+    text = "\n".join(sections)
+    if skipped:
+        text += "\nSkipped:\n\n" + "\n".join(skipped) + "\n"
+    return text, len(sections)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = report_parser(__doc__)
+    parser.add_argument("--env", default=None, help="only the runs of this env (its name, e.g. pucks_stack3)")
+    parser.add_argument(
+        "--cache-dir", type=Path, action="append", default=[], help="another stage cache to search (repeatable)"
+    )
+    args = parser.parse_args(argv)
+    experiment = args.experiment or f"fig5-{args.scale}"
+    runs = latest_per(
+        report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=False),
+        RUN_PARAMS,
+    )
+    root = project_root()
+    text, tables = report(runs, lambda run: cache_roots(run, root, args.cache_dir), args.env)
+    if not tables:
+        # A checkout without the runs' stage cache (a fresh clone) must not overwrite a committed report.
+        print(f"no run of {experiment!r} has its stage cache entries and ground truth: nothing written\n{text}")
+        return 1
+    head = (
+        f"# OPI's blocks against the ground truth: {experiment}\n\n"
+        "Rows: the task's action types (`label_names`); columns: the learned state-action blocks; "
+        "counts of the dataset's transitions. `python -m opi_runner.reports.blocks` wrote it.\n\n"
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / f"blocks_{experiment}.md"
+    out.write_text(head + text)
+    print(f"wrote {out} ({tables} runs with a table)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""The blocks report: learned blocks against the ground-truth action types, from the stage cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from opi_runner.envs.pucks_world import label_names
+from opi_runner.reports import blocks
+from opi_runner.reports.store import finished_runs
+
+
+def test_contingency_counts_each_type_per_block_and_keeps_empty_blocks() -> None:
+    table = blocks.contingency(np.array([0, 0, 2, 2, 2]), np.array([1, 0, 1, 1, 0]), num_types=3)
+    assert table.tolist() == [[1, 0, 1], [1, 0, 2], [0, 0, 0]]
+    with pytest.raises(ValueError, match="2 block labels but 3"):
+        blocks.contingency(np.array([0, 1]), np.array([0, 1, 1]), num_types=2)
+    with pytest.raises(ValueError, match=r"in \[0, 2\)"):
+        blocks.contingency(np.array([0, 1]), np.array([0, 2]), num_types=2)
+
+
+def test_a_block_mixes_types_when_its_second_type_holds_a_tenth_of_it() -> None:
+    names = ("do nothing", "pick", "place")
+    table = np.array([[60, 5, 0], [40, 95, 0], [0, 0, 7]])
+    assert blocks.mixed_blocks(table, names) == ["block 0: do nothing (60), pick (40)"]
+    assert blocks.mixed_blocks(table, names, share=0.05) == [
+        "block 0: do nothing (60), pick (40)",
+        "block 1: pick (95), do nothing (5)",
+    ]
+
+
+@pytest.mark.slow
+def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, tmp_path) -> None:
+    """A smoke 2-puck stacking job, then the report from its store and cache: one table whose
+    counts are the dataset's transitions per action type; without the cache, the run is skipped."""
+    runner("+sweep=fig5_smoke", "tracking.experiment=fig5-smoke")
+    out = tmp_path / "results"
+    args = ["--scale", "smoke", "--tracking-uri", runner.uri, "--no-archive", "--out", str(out)]
+    assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache")]) == 0
+    text = (out / "blocks_fig5-smoke.md").read_text()
+    assert text.count("#### pucks_stack2, seed 0, T_a = ") == 1 and "Skipped" not in text
+    (run,) = [r for r in finished_runs(runner.uri, "fig5-smoke") if "plan/mean_episode_reward" in r.metrics]
+    names = label_names("stack", 2)
+    rows = [
+        line.split(" | ") for line in text.splitlines() if line.startswith("| ") and line[2:].split(" |")[0] in names
+    ]
+    assert rows and sum(int(c.strip(" |")) for row in rows for c in row[1:]) == run.metrics["collect/dataset_size"]
+    assert "(r = 10)" in text  # the goal block is marked by its reward
+
+    skipped, tables = blocks.report([run], lambda r: [tmp_path / "elsewhere"])
+    assert tables == 0 and "its stage cache entries are not in" in skipped
