@@ -20,13 +20,15 @@ def test_contingency_counts_each_type_per_block_and_keeps_empty_blocks() -> None
 
 
 def test_a_block_mixes_types_when_its_second_type_holds_a_tenth_of_it() -> None:
-    names = ("do nothing", "pick", "place")
     table = np.array([[60, 5, 0], [40, 95, 0], [0, 0, 7]])
-    assert blocks.mixed_blocks(table, names) == ["block 0: do nothing (60), pick (40)"]
-    assert blocks.mixed_blocks(table, names, share=0.05) == [
-        "block 0: do nothing (60), pick (40)",
-        "block 1: pick (95), do nothing (5)",
-    ]
+    assert blocks.mixed_blocks(table) == [(0, [0, 1])]
+    assert blocks.mixed_blocks(table, share=0.05) == [(0, [0, 1]), (1, [1, 0])]
+
+
+def test_next_states_are_named_by_the_blocks_of_their_keys_most_common_first() -> None:
+    keys = np.array([[False, False, False], [True, False, True], [False, True, False]])
+    text = blocks.next_states_text(keys, goal_key=0, next_keys=np.array([2, 1, 1, 0, 1, 2, 2, 2]), top=2)
+    assert text == "{1} 4, {0, 2} 3"
 
 
 @pytest.mark.slow

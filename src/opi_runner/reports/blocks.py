@@ -11,7 +11,9 @@ the project's stage cache, the stage cache of the frozen snapshot of the run's c
 (``scripts/frozen.sh``), or a ``--cache-dir``. The report writes, per run, the contingency table
 of action type (rows) against learned block (columns; the rewarded blocks marked) and the blocks
 that mix action types: a column with two action types is a merge, an action type in two columns
-a split. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
+a split. For a merge it gives the abstract states (as the blocks of their keys) that each of its
+action types leads to: types that lead to the same ones are stable under the partition, so OPI
+has nothing to split them by. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
 with no table at all (e.g. a fresh clone, which has no stage cache) nothing is written.
 """
 
@@ -50,18 +52,29 @@ def contingency(block_labels: np.ndarray, reference: np.ndarray, num_types: int)
     return table
 
 
-def mixed_blocks(table: np.ndarray, names: Sequence[str], share: float = MIX_SHARE) -> list[str]:
-    """Each block whose second largest action type holds at least ``share`` of it, as
-    "block k: type (count), type (count), ..." with every type of >= ``share``, largest first."""
-    lines = []
+def mixed_blocks(table: np.ndarray, share: float = MIX_SHARE) -> list[tuple[int, list[int]]]:
+    """The blocks whose second largest action type holds at least ``share`` of the block: each
+    as ``(block, its action types of >= share, largest first)``."""
+    mixed = []
     for block in range(table.shape[1]):
         column = table[:, block]
-        total = column.sum()
         order = np.argsort(-column, kind="stable")
-        kept = [t for t in order if total and column[t] >= share * total]
+        kept = [int(t) for t in order if column.sum() and column[t] >= share * column.sum()]
         if len(kept) >= 2:
-            lines.append(f"block {block}: " + ", ".join(f"{names[t]} ({column[t]})" for t in kept))
-    return lines
+            mixed.append((block, kept))
+    return mixed
+
+
+def next_states_text(keys: np.ndarray, goal_key: int, next_keys: np.ndarray, top: int = 3) -> str:
+    """The ``top`` most common abstract states some transitions lead to, each as the blocks of
+    its key ("goal" for the goal) and its count: ``"{0, 2, 3} 956, {0, 2} 17"``."""
+    ids, counts = np.unique(np.asarray(next_keys), return_counts=True)
+    order = np.argsort(-counts, kind="stable")[:top]
+
+    def key_text(k: int) -> str:
+        return "goal" if k == goal_key else "{" + ", ".join(map(str, np.flatnonzero(keys[k]))) + "}"
+
+    return ", ".join(f"{key_text(int(ids[i]))} {counts[i]}" for i in order)
 
 
 def table_md(table: np.ndarray, names: Sequence[str], block_rewards: Sequence[float]) -> str:
@@ -133,9 +146,21 @@ def run_section(run: Run, roots: Sequence[Path]) -> tuple[str | None, str]:
         f"#### {p['env.name']}, seed {p['seed']}, T_a = {p['thresholds.ta']}, T_c = {p['thresholds.tc']}: "
         f"{result.num_blocks} blocks, {result.stop_reason}; planning reward {m.get('plan/mean_episode_reward', float('nan')):.1f}"
     )
-    mixed = mixed_blocks(table, names)
-    notes = "\n".join(f"- {line}" for line in mixed) if mixed else "- no block mixes action types"
-    return f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes}\n", ""
+    block_labels = np.asarray(result.block_labels)
+    notes = []
+    for block, types in mixed_blocks(table):
+        parts = []
+        for t in types:
+            leads_to = result.next_keys[(block_labels == block) & (labels == t)]
+            parts.append(
+                f"{names[t]} ({table[t, block]}; next: {next_states_text(result.keys, result.goal_key, leads_to)})"
+            )
+        notes.append(f"- block {block}: " + "; ".join(parts))
+    notes_text = "\n".join(notes) if notes else "- no block mixes action types"
+    return (
+        f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes_text}\n",
+        "",
+    )
 
 
 def _order(run: Run) -> tuple:
