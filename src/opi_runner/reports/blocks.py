@@ -32,8 +32,10 @@ from opi_runner.project import project_root
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
-#: The params that name one run of a grid; its latest run counts (as in the Figure 5 report).
+#: The params that name one partition (a task, a cell, a seed): its latest run counts.
 RUN_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
+#: The tags of the stage cache entries a run's partition and dataset are in.
+PARTITION_TAG, DATASET_TAG = "opi.cache.partition", "opi.cache.collect"
 #: A block mixes action types when its second largest one holds at least this share of it.
 MIX_SHARE = 0.1
 
@@ -128,8 +130,8 @@ def run_section(run: Run, roots: Sequence[Path]) -> tuple[str | None, str]:
     """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``."""
     from opi_runner.experience import TransitionStore
 
-    partition = _entry(run.tags.get("opi.cache.partition", ""), roots, "partition.pkl")
-    dataset = _entry(run.tags.get("opi.cache.collect", ""), roots, "dataset.npz")
+    partition = _entry(run.tags.get(PARTITION_TAG, ""), roots, "partition.pkl")
+    dataset = _entry(run.tags.get(DATASET_TAG, ""), roots, "dataset.npz")
     if partition is None or dataset is None:
         return None, "its stage cache entries are not in " + ", ".join(map(str, roots))
     names = task_label_names(run)
@@ -202,10 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    runs = latest_per(
-        report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=False),
-        RUN_PARAMS,
-    )
+    stored = report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=False)
+    # Runs that built no partition (Table 1's baselines, share-weights) have nothing to show.
+    runs = latest_per([r for r in stored if PARTITION_TAG in r.tags], RUN_PARAMS)
     root = project_root()
     text, tables = report(runs, lambda run: cache_roots(run, root, args.cache_dir), args.env)
     if not tables:
