@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mlflow.entities import Metric, Param
 
 from opi_runner.envs.pucks_world import label_names
 from opi_runner.reports import blocks
-from opi_runner.reports.store import finished_runs
+from opi_runner.reports.store import finished_runs, open_client
 
 
 def test_contingency_counts_each_type_per_block_and_keeps_empty_blocks() -> None:
@@ -36,12 +37,18 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
     """A smoke 2-puck stacking job, then the report from its store and cache: one table whose
     counts are the dataset's transitions per action type; without the cache, the run is skipped."""
     runner("+sweep=fig5_smoke", "tracking.experiment=fig5-smoke")
+    (run,) = [r for r in finished_runs(runner.uri, "fig5-smoke") if "plan/mean_episode_reward" in r.metrics]
+    # A later run of the same task, cell and seed that built no partition (as Table 1's baselines
+    # after their source): the report keeps the run that did.
+    client = open_client(runner.uri)
+    later = client.create_run(client.get_experiment_by_name("fig5-smoke").experiment_id).info.run_id
+    client.log_batch(later, params=[Param(k, v) for k, v in run.params.items()], metrics=[Metric("x", 1.0, 0, 0)])
+    client.set_terminated(later, "FINISHED")
     out = tmp_path / "results"
     args = ["--scale", "smoke", "--tracking-uri", runner.uri, "--no-archive", "--out", str(out)]
     assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache")]) == 0
     text = (out / "blocks_fig5-smoke.md").read_text()
     assert text.count("#### pucks_stack2, seed 0, T_a = ") == 1 and "Skipped" not in text
-    (run,) = [r for r in finished_runs(runner.uri, "fig5-smoke") if "plan/mean_episode_reward" in r.metrics]
     names = label_names("stack", 2)
     rows = [
         line.split(" | ") for line in text.splitlines() if line.startswith("| ") and line[2:].split(" |")[0] in names
