@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from mlflow.entities import Metric, Param
@@ -46,7 +48,7 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
     client.set_terminated(later, "FINISHED")
     out = tmp_path / "results"
     args = ["--scale", "smoke", "--tracking-uri", runner.uri, "--no-archive", "--out", str(out)]
-    assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache")]) == 0
+    assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache"), "--plan"]) == 0
     text = (out / "blocks_fig5-smoke.md").read_text()
     assert text.count("#### pucks_stack2, seed 0, T_a = ") == 1 and "Skipped" not in text
     names = label_names("stack", 2)
@@ -55,6 +57,18 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
     ]
     assert rows and sum(int(c.strip(" |")) for row in rows for c in row[1:]) == run.metrics["collect/dataset_size"]
     assert "(r = 10)" in text  # the goal block is marked by its reward
+    # The replayed planning is the plan stage's: the same successes, and every step counted once.
+    episodes = int(run.params["plan.episodes"])
+    replayed = re.search(r"Planning replayed \((\d+) episodes, seed 0\): (\d+) reached the goal .*, (\d+) steps", text)
+    assert replayed and int(replayed[1]) == episodes
+    assert int(replayed[2]) == round(run.metrics["plan/success_rate"] * episodes)
+    assert int(replayed[3]) == round(run.metrics["plan/mean_episode_length"] * episodes)
+    plan_rows = [
+        line
+        for line in text.split("Planning replayed", 1)[1].splitlines()
+        if line.startswith("| ") and not line.startswith("| abstract state")
+    ]
+    assert sum(int(line.rsplit("|", 2)[1]) for line in plan_rows) == int(replayed[3])
 
     skipped, tables = blocks.report([run], lambda r: [tmp_path / "elsewhere"])
     assert tables == 0 and "its stage cache entries are not in" in skipped

@@ -13,7 +13,10 @@ of action type (rows) against learned block (columns; the rewarded blocks marked
 that mix action types: a column with two action types is a merge, an action type in two columns
 a split. For a merge it gives the abstract states (as the blocks of their keys) that each of its
 action types leads to: types that lead to the same ones are stable under the partition, so OPI
-has nothing to split them by. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
+has nothing to split them by. With ``--plan`` it also plays each run's planning evaluation
+again (the same quotient, policy, seeds and episodes as the plan stage) and counts its steps per
+abstract state, block chosen and the action type the env says each action was: where a plan
+that is right in the abstract fails in the real task. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
 with no table at all (e.g. a fresh clone, which has no stage cache) nothing is written.
 """
 
@@ -29,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from opi_runner.project import project_root
+from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
@@ -72,11 +76,15 @@ def next_states_text(keys: np.ndarray, goal_key: int, next_keys: np.ndarray, top
     its key ("goal" for the goal) and its count: ``"{0, 2, 3} 956, {0, 2} 17"``."""
     ids, counts = np.unique(np.asarray(next_keys), return_counts=True)
     order = np.argsort(-counts, kind="stable")[:top]
+    return ", ".join(f"{key_text(keys, goal_key, int(ids[i]))} {counts[i]}" for i in order)
 
-    def key_text(k: int) -> str:
-        return "goal" if k == goal_key else "{" + ", ".join(map(str, np.flatnonzero(keys[k]))) + "}"
 
-    return ", ".join(f"{key_text(int(ids[i]))} {counts[i]}" for i in order)
+def key_text(keys: np.ndarray, goal_key: int, k: int) -> str:
+    """Abstract state ``k`` as the blocks of its key: ``"{0, 2, 3}"``; "goal", or "unseen" for
+    a key absent from the data (-1)."""
+    if k == goal_key:
+        return "goal"
+    return "unseen" if k < 0 else "{" + ", ".join(map(str, np.flatnonzero(keys[k]))) + "}"
 
 
 def table_md(table: np.ndarray, names: Sequence[str], block_rewards: Sequence[float]) -> str:
@@ -96,20 +104,88 @@ def _param_value(text: str) -> Any:
         return text
 
 
-def task_label_names(run: Run) -> tuple[str, ...] | None:
-    """The ground-truth label names of the run's env (None: its task has none), from the env
-    its params build."""
+def run_env(run: Run):
+    """A fresh env as the run's params (``env.id``, ``env.kwargs.*``) make it."""
     import gymnasium as gym
 
     import opi_runner.envs  # noqa: F401  (registers the envs)
 
     prefix = "env.kwargs."
     kwargs = {k[len(prefix) :]: _param_value(v) for k, v in run.params.items() if k.startswith(prefix)}
-    env = gym.make(run.params["env.id"], **kwargs)
+    return gym.make(run.params["env.id"], **kwargs)
+
+
+def task_label_names(run: Run) -> tuple[str, ...] | None:
+    """The ground-truth label names of the run's env (None: its task has none)."""
+    env = run_env(run)
     try:
         return getattr(env.unwrapped, "label_names", None)
     finally:
         env.close()
+
+
+class _RecordingPolicy(QuotientPolicy):
+    """A :class:`~opi_runner.quotient.QuotientPolicy` that notes each step's abstract state and
+    the predicted block of the action it takes. It predicts once per step (the classifier over
+    every action is the cost of a step) and acts exactly as the plain policy: the same rng draws."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.steps: list[tuple[int, int]] = []
+        self._prediction: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def predict(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._prediction if self._prediction is not None else super().predict(obs)
+
+    def act(self, obs: Any) -> int:
+        self._prediction = super().predict(obs)
+        try:
+            state, action = self.abstract_state(obs), super().act(obs)
+            self.steps.append((state, int(self._prediction[0][action])))
+        finally:
+            self._prediction = None
+        return action
+
+
+def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
+    """The run's planning evaluation played again (the plan stage's quotient, policy, episodes and
+    seeds, so the same episodes), as markdown: its success count beside the logged one, then
+    the steps per abstract state, block the policy chose and the action type the env says the
+    action was (``info["action_label"]``), most frequent first."""
+    import gymnasium as gym
+
+    p = run.params
+    seed, episodes = int(p["seed"]), int(p.get("plan.episodes", 50))
+    quotient = QuotientMDP.from_partition(result)
+    q_values = quotient.value_iteration(gamma=float(p.get("plan.gamma", 0.99)))
+    policy = _RecordingPolicy(
+        quotient, result.classifier, tc=float(p["thresholds.tc"]), rng=np.random.default_rng(seed), q_values=q_values
+    )
+    labels: list[int] = []
+
+    class Labels(gym.Wrapper):
+        def step(self, action):
+            out = super().step(action)
+            labels.append(int(out[4].get("action_label", -1)))
+            return out
+
+    env = Labels(run_env(run))
+    evaluation = evaluate(env, policy, episodes=episodes, seed=seed)
+    env.close()
+    counts: dict[tuple[int, int, int], int] = {}
+    for (state, block), label in zip(policy.steps, labels, strict=True):
+        counts[state, block, label] = counts.get((state, block, label), 0) + 1
+    lines = [
+        f"| {key_text(result.keys, result.goal_key, state)} | {block} | {names[label] if label >= 0 else '?'} | {n} |"
+        for (state, block, label), n in sorted(counts.items(), key=lambda item: -item[1])
+    ]
+    logged = run.metrics.get("plan/success_rate")
+    head = (
+        f"Planning replayed ({episodes} episodes, seed {seed}): {int(evaluation.successes.sum())} reached the goal"
+        + (f" (the run logged a success rate of {logged:.2f})" if logged is not None else "")
+        + f", {len(policy.steps)} steps:\n\n"
+    )
+    return head + md_table(["abstract state", "block chosen", "action type", "steps"], lines)
 
 
 def cache_roots(run: Run, root: Path, extra: Sequence[Path] = ()) -> list[Path]:
@@ -126,8 +202,9 @@ def _entry(key: str, roots: Sequence[Path], name: str) -> Path | None:
     return next((r / key / name for r in roots if key and (r / key / name).is_file()), None)
 
 
-def run_section(run: Run, roots: Sequence[Path]) -> tuple[str | None, str]:
-    """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``."""
+def run_section(run: Run, roots: Sequence[Path], plan: bool = False) -> tuple[str | None, str]:
+    """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``; with ``plan``, the
+    section ends with :func:`replay_plan`."""
     from opi_runner.experience import TransitionStore
 
     partition = _entry(run.tags.get(PARTITION_TAG, ""), roots, "partition.pkl")
@@ -159,10 +236,12 @@ def run_section(run: Run, roots: Sequence[Path]) -> tuple[str | None, str]:
             )
         notes.append(f"- block {block}: " + "; ".join(parts))
     notes_text = "\n".join(notes) if notes else "- no block mixes action types"
-    return (
-        f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes_text}\n",
-        "",
+    section = (
+        f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes_text}\n"
     )
+    if plan:
+        section += "\n" + replay_plan(run, result, names)
+    return section, ""
 
 
 def _order(run: Run) -> tuple:
@@ -175,14 +254,15 @@ def _order(run: Run) -> tuple:
     )
 
 
-def report(runs: Iterable[Run], roots_of, env: str | None = None) -> tuple[str, int]:
+def report(runs: Iterable[Run], roots_of, env: str | None = None, plan: bool = False) -> tuple[str, int]:
     """The report's markdown for ``runs`` (of ``env`` only, if given) and how many had a table;
-    ``roots_of(run)`` gives the cache roots to search (:func:`cache_roots`)."""
+    ``roots_of(run)`` gives the cache roots to search (:func:`cache_roots`); ``plan``: each
+    section replays the run's planning (:func:`replay_plan`)."""
     sections, skipped = [], []
     for run in sorted(runs, key=_order):
         if "env.id" not in run.params or (env and run.params.get("env.name") != env):
             continue
-        section, why = run_section(run, roots_of(run))
+        section, why = run_section(run, roots_of(run), plan)
         if section is None:
             p = run.params
             skipped.append(
@@ -200,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = report_parser(__doc__)
     parser.add_argument("--env", default=None, help="only the runs of this env (its name, e.g. pucks_stack3)")
     parser.add_argument(
+        "--plan",
+        action="store_true",
+        help="replay each run's planning evaluation and count its steps per abstract state, block and action type",
+    )
+    parser.add_argument(
         "--cache-dir", type=Path, action="append", default=[], help="another stage cache to search (repeatable)"
     )
     args = parser.parse_args(argv)
@@ -208,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     # Runs that built no partition (Table 1's baselines, share-weights) have nothing to show.
     runs = latest_per([r for r in stored if PARTITION_TAG in r.tags], RUN_PARAMS)
     root = project_root()
-    text, tables = report(runs, lambda run: cache_roots(run, root, args.cache_dir), args.env)
+    text, tables = report(runs, lambda run: cache_roots(run, root, args.cache_dir), args.env, args.plan)
     if not tables:
         # A checkout without the runs' stage cache (a fresh clone) must not overwrite a committed report.
         print(f"no run of {experiment!r} has its stage cache entries and ground truth: nothing written\n{text}")
