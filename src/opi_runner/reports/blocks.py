@@ -16,8 +16,9 @@ action types leads to: types that lead to the same ones are stable under the par
 has nothing to split them by. With ``--plan`` it also plays each run's planning evaluation
 again (the same quotient, policy, seeds and episodes as the plan stage) and counts its steps per
 abstract state, block chosen and the action type the env says each action was: where a plan
-that is right in the abstract fails in the real task. Runs whose entries are gone, or whose task has no ground truth, are listed as skipped;
-with no table at all (e.g. a fresh clone, which has no stage cache) nothing is written.
+that is right in the abstract fails in the real task. Runs whose entries are gone, or whose task
+has no ground truth, are listed as skipped; with no table at all (e.g. a fresh clone, which has
+no stage cache) nothing is written.
 """
 
 from __future__ import annotations
@@ -25,10 +26,12 @@ from __future__ import annotations
 import ast
 import pickle
 import sys
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from opi_runner.project import project_root
@@ -104,10 +107,8 @@ def _param_value(text: str) -> Any:
         return text
 
 
-def run_env(run: Run):
+def run_env(run: Run) -> gym.Env:
     """A fresh env as the run's params (``env.id``, ``env.kwargs.*``) make it."""
-    import gymnasium as gym
-
     import opi_runner.envs  # noqa: F401  (registers the envs)
 
     prefix = "env.kwargs."
@@ -147,13 +148,24 @@ class _RecordingPolicy(QuotientPolicy):
         return action
 
 
+class _ActionLabels(gym.Wrapper):
+    """Notes the ground-truth type of every action taken (``info["action_label"]``, -1 unknown)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.labels: list[int] = []
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.labels.append(int(info.get("action_label", -1)))
+        return obs, reward, terminated, truncated, info
+
+
 def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
     """The run's planning evaluation played again (the plan stage's quotient, policy, episodes and
     seeds, so the same episodes), as markdown: its success count beside the logged one, then
     the steps per abstract state, block the policy chose and the action type the env says the
     action was (``info["action_label"]``), most frequent first."""
-    import gymnasium as gym
-
     p = run.params
     seed, episodes = int(p["seed"]), int(p.get("plan.episodes", 50))
     quotient = QuotientMDP.from_partition(result)
@@ -161,23 +173,13 @@ def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
     policy = _RecordingPolicy(
         quotient, result.classifier, tc=float(p["thresholds.tc"]), rng=np.random.default_rng(seed), q_values=q_values
     )
-    labels: list[int] = []
-
-    class Labels(gym.Wrapper):
-        def step(self, action):
-            out = super().step(action)
-            labels.append(int(out[4].get("action_label", -1)))
-            return out
-
-    env = Labels(run_env(run))
+    env = _ActionLabels(run_env(run))
     evaluation = evaluate(env, policy, episodes=episodes, seed=seed)
     env.close()
-    counts: dict[tuple[int, int, int], int] = {}
-    for (state, block), label in zip(policy.steps, labels, strict=True):
-        counts[state, block, label] = counts.get((state, block, label), 0) + 1
+    counts = Counter((state, block, label) for (state, block), label in zip(policy.steps, env.labels, strict=True))
     lines = [
         f"| {key_text(result.keys, result.goal_key, state)} | {block} | {names[label] if label >= 0 else '?'} | {n} |"
-        for (state, block, label), n in sorted(counts.items(), key=lambda item: -item[1])
+        for (state, block, label), n in counts.most_common()
     ]
     logged = run.metrics.get("plan/success_rate")
     head = (
