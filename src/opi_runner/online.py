@@ -24,7 +24,7 @@ from opi_runner.classifiers.base import StateActionClassifier
 from opi_runner.envs.exact_model import ExactModel
 from opi_runner.experience import TransitionStore
 from opi_runner.opi import OPIConfig, online_partition_iteration
-from opi_runner.quotient import MemoQuotientPolicy, QuotientMDP
+from opi_runner.quotient import MemoQuotientPolicy
 
 
 @dataclass
@@ -186,6 +186,4 @@ def _rebuild(
         return None
     result.num_blocks.append(partition.num_blocks)
     result.num_state_blocks.append(partition.num_state_blocks)
-    quotient = QuotientMDP.from_partition(partition)
-    q_values = quotient.value_iteration(gamma=gamma)
-    return MemoQuotientPolicy(quotient, partition.classifier, tc=config.tc, rng=rng, q_values=q_values)
+    return MemoQuotientPolicy.from_partition(partition, tc=config.tc, rng=rng, gamma=gamma)

@@ -15,3 +15,14 @@ def project_root() -> Path:
     """``$OPI_PROJECT_ROOT`` (run.py sets it for its launcher's workers), else the checkout this
     package is in."""
     return Path(os.environ.get(ROOT_ENV) or Path(__file__).resolve().parents[2])
+
+
+def stage_cache(root: Path) -> Path:
+    """The stage cache of checkout ``root`` (``cache_dir`` in conf/config.yaml)."""
+    return root / ".cache" / "stages"
+
+
+def snapshot_dir(root: Path, commit: str) -> Path:
+    """The frozen snapshot of ``commit`` that scripts/frozen.sh makes in checkout ``root``: a
+    worktree named by the commit's first 12 hex digits, with a stage cache of its own."""
+    return root / ".cache" / "snapshots" / commit[:12]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
 import gymnasium as gym
 import numpy as np
@@ -205,6 +205,16 @@ class QuotientPolicy:
         self.q_values = quotient.value_iteration() if q_values is None else np.asarray(q_values, dtype=np.float64)
         if self.q_values.shape != (quotient.num_blocks,):
             raise ValueError(f"q_values must have shape ({quotient.num_blocks},), got {self.q_values.shape}")
+
+    @classmethod
+    def from_partition(
+        cls, result: OPIResult, tc: float, rng: np.random.Generator | int | None = None, gamma: float = 0.99
+    ) -> Self:
+        """This policy class on the quotient MDP of an OPI partition (Definition 6), with the
+        Q-values of value iteration at discount ``gamma``: the plan stage's policy."""
+        quotient = QuotientMDP.from_partition(result)
+        q_values = quotient.value_iteration(gamma=gamma)
+        return cls(quotient, result.classifier, tc=tc, rng=rng, q_values=q_values)
 
     def predict(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(blocks, confidence, keep)``: the ``(A,)`` predicted block and confidence of each

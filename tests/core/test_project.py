@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from opi_runner.project import ROOT_ENV, project_root
+from opi_runner.project import ROOT_ENV, project_root, stage_cache
 
 CHECKOUT = Path(__file__).resolve().parents[2]
 
@@ -34,3 +34,10 @@ def test_pipeline_and_reports_use_it() -> None:
     register_resolvers()
     assert OmegaConf.create({"r": "${project_root:}"}).r == str(project_root())
     assert report_parser(None).parse_args([]).out == project_root() / "results"
+
+
+def test_the_stage_cache_is_the_configs_cache_dir() -> None:
+    """The reports find a run's stage cache entries where the pipeline wrote them."""
+    from opi_runner.pipeline.cli import compose_checked
+
+    assert Path(compose_checked([]).cache_dir) == stage_cache(project_root())

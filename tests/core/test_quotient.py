@@ -8,7 +8,7 @@ import pytest
 
 from opi_runner.classifiers import StateActionClassifier
 from opi_runner.opi import OPIResult
-from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+from opi_runner.quotient import MemoQuotientPolicy, QuotientMDP, QuotientPolicy, evaluate
 
 FAR, NEAR, GOAL = 0, 1, 2
 
@@ -100,6 +100,27 @@ def test_from_partition_majority_vote():
     np.testing.assert_array_equal(quotient.block_next, [2, 0])
     np.testing.assert_array_equal(quotient.start_states, [1, 2])
     assert quotient.goal_state == 0
+
+
+def test_policy_from_partition_is_the_plan_stages_policy():
+    """The partition's quotient, value iteration at the given discount, the partition's classifier,
+    and the subclass it is called on (online OPI's memo policy, the blocks report's recorder)."""
+    result = OPIResult(
+        block_labels=np.array([0, 1, 2]),
+        num_blocks=3,
+        block_rewards=np.array([0.0, 10.0, 0.0]),
+        classifier=Fixed([0, 2], [1, 1]),
+        keys=np.array([[0, 0, 0], [1, 0, 1], [0, 1, 0]], dtype=bool),
+        goal_key=0,
+        next_keys=np.array([2, 0, 1]),
+        start_keys=np.array([1, -1, -1]),
+        next_confidence=np.ones(3, np.float32),
+    )
+    policy = MemoQuotientPolicy.from_partition(result, tc=0.3, rng=0, gamma=0.5)
+    assert type(policy) is MemoQuotientPolicy and policy.classifier is result.classifier and policy.tc == 0.3
+    np.testing.assert_array_equal(policy.quotient.block_next, QuotientMDP.from_partition(result).block_next)
+    np.testing.assert_allclose(policy.q_values, policy.quotient.value_iteration(gamma=0.5))
+    assert not np.allclose(policy.q_values, policy.quotient.value_iteration(gamma=0.9))
 
 
 def test_policy_takes_highest_q_and_samples_by_confidence():

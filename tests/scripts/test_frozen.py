@@ -6,6 +6,8 @@ import os
 import subprocess
 from pathlib import Path
 
+from opi_runner.project import snapshot_dir
+
 FROZEN = Path(__file__).resolve().parents[2] / "scripts" / "frozen.sh"
 
 
@@ -30,7 +32,7 @@ def test_the_command_sees_the_commit_not_the_edited_tree(tmp_path: Path) -> None
     assert "uncommitted changes are not in the snapshot" in first.stderr
     commit = _git(repo, "rev-parse", "--short=12", "HEAD")
     snapshot = repo / ".cache" / "snapshots" / commit
-    assert frozen("pwd").stdout.strip() == str(snapshot)
+    assert frozen("pwd").stdout.strip() == str(snapshot) == str(snapshot_dir(repo, commit))  # the reports look there
     # The snapshot's own src/ comes first on the path, and the same commit reuses the snapshot.
     assert frozen("printenv", "PYTHONPATH").stdout.startswith(f"{snapshot}/src")
     (snapshot / "marker").write_text("kept")

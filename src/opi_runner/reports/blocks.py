@@ -34,8 +34,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from opi_runner.project import project_root
-from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+from opi_runner.project import project_root, snapshot_dir, stage_cache
+from opi_runner.quotient import QuotientPolicy, evaluate
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 
@@ -168,10 +168,8 @@ def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
     action was (``info["action_label"]``), most frequent first."""
     p = run.params
     seed, episodes = int(p["seed"]), int(p.get("plan.episodes", 50))
-    quotient = QuotientMDP.from_partition(result)
-    q_values = quotient.value_iteration(gamma=float(p.get("plan.gamma", 0.99)))
-    policy = _RecordingPolicy(
-        quotient, result.classifier, tc=float(p["thresholds.tc"]), rng=np.random.default_rng(seed), q_values=q_values
+    policy = _RecordingPolicy.from_partition(
+        result, tc=float(p["thresholds.tc"]), rng=np.random.default_rng(seed), gamma=float(p.get("plan.gamma", 0.99))
     )
     env = _ActionLabels(run_env(run))
     evaluation = evaluate(env, policy, episodes=episodes, seed=seed)
@@ -194,9 +192,9 @@ def cache_roots(run: Run, root: Path, extra: Sequence[Path] = ()) -> list[Path]:
     """Where the run's stage cache entries may be: ``extra``, the project's stage cache, and
     that of the frozen snapshot of the run's commit."""
     commit = run.tags.get("git.commit", "")
-    roots = [*extra, root / ".cache" / "stages"]
+    roots = [*extra, stage_cache(root)]
     if commit:
-        roots.append(root / ".cache" / "snapshots" / commit[:12] / ".cache" / "stages")
+        roots.append(stage_cache(snapshot_dir(root, commit)))
     return roots
 
 

@@ -44,15 +44,13 @@ def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> S
     key = plan_key(cfg, partitioned.key)
 
     def compute(out: Path) -> None:
-        from opi_runner.quotient import QuotientMDP, QuotientPolicy, evaluate
+        from opi_runner.quotient import QuotientPolicy, evaluate
 
-        result = load_partition(partitioned)
-        quotient = QuotientMDP.from_partition(result)
-        q_values = quotient.value_iteration(gamma=cfg.plan.gamma)
-        env = StartRecorder(make_env(cfg.env))
-        policy = QuotientPolicy(
-            quotient, result.classifier, tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), q_values=q_values
+        policy = QuotientPolicy.from_partition(
+            load_partition(partitioned), tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), gamma=cfg.plan.gamma
         )
+        quotient = policy.quotient
+        env = StartRecorder(make_env(cfg.env))
         evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=show_progress())
         metrics = {
             "plan/mean_episode_reward": float(evaluation.mean_reward),
