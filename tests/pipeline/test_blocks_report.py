@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from mlflow.entities import Metric, Param
 
+from opi_runner.classifiers import StateActionClassifier
 from opi_runner.envs.pucks_world import label_names
+from opi_runner.quotient import QuotientMDP
 from opi_runner.reports import blocks
 from opi_runner.reports.store import finished_runs, open_client
 
@@ -32,6 +34,38 @@ def test_next_states_are_named_by_the_blocks_of_their_keys_most_common_first() -
     keys = np.array([[False, False, False], [True, False, True], [False, True, False]])
     text = blocks.next_states_text(keys, goal_key=0, next_keys=np.array([2, 1, 1, 0, 1, 2, 2, 2]), top=2)
     assert text == "{1} 4, {0, 2} 3"
+
+
+class _SameEverywhere(StateActionClassifier):
+    """Predicts blocks (1, 1, 0) with confidences (0.6, 0.4, 0.99) for every state."""
+
+    num_actions = 3
+
+    def fit(self, states, actions, labels, num_blocks, *, seed):
+        return {}
+
+    def predict_proba(self, states, actions):
+        raise NotImplementedError
+
+    def predict_all_actions(self, states):
+        n = len(np.asarray(states))
+        return np.tile([1, 1, 0], (n, 1)), np.tile(np.float32([0.6, 0.4, 0.99]), (n, 1))
+
+
+@pytest.mark.parametrize("most_confident", [False, True])
+def test_the_replays_rules_sample_the_best_block_or_take_its_most_confident_action(most_confident) -> None:
+    """Block 1 leads to the goal: the paper's rule samples its actions 0 and 1 by confidence
+    (0.6 : 0.4), most-confident takes action 0 every time; both record block 1 each step."""
+    keys = np.array([[True, True], [False, False]])
+    quotient = QuotientMDP(keys, np.array([0, 1]), np.array([0.0, 10.0]), goal_state=1, start_states=np.array([0]))
+    policy = blocks._RecordingPolicy(quotient, _SameEverywhere(), rng=0)
+    policy.most_confident = most_confident
+    actions = [policy.act(np.zeros(2)) for _ in range(200)]
+    assert policy.steps == [(0, 1)] * 200
+    if most_confident:
+        assert set(actions) == {0}
+    else:
+        assert set(actions) == {0, 1} and 0.5 < actions.count(0) / 200 < 0.7
 
 
 @pytest.mark.slow
@@ -69,6 +103,13 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
         if line.startswith("| ") and not line.startswith("| abstract state")
     ]
     assert sum(int(line.rsplit("|", 2)[1]) for line in plan_rows) == int(replayed[3])
+    # Another rule's replay goes to a file of its own; the paper's stays as it was.
+    assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache"), "--plan", "most-confident"]) == 0
+    assert (
+        "Planning replayed with the chosen block's most confident action ("
+        in (out / "blocks_fig5-smoke_most-confident.md").read_text()
+    )
+    assert (out / "blocks_fig5-smoke.md").read_text() == text
 
     skipped, tables = blocks.report([run], lambda r: [tmp_path / "elsewhere"])
     assert tables == 0 and "its stage cache entries are not in" in skipped

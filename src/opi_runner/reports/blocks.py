@@ -16,7 +16,8 @@ action types leads to: types that lead to the same ones are stable under the par
 has nothing to split them by. With ``--plan`` it also plays each run's planning evaluation
 again (the same quotient, policy, seeds and episodes as the plan stage) and counts its steps per
 abstract state, block chosen and the action type the env says each action was: where a plan
-that is right in the abstract fails in the real task. Runs whose entries are gone, or whose task
+that is right in the abstract fails in the real task. ``--plan most-confident`` replays it with
+the chosen block's most confident action instead of the paper's sampling by confidence. Runs whose entries are gone, or whose task
 has no ground truth, are listed as skipped; with no table at all (e.g. a fresh clone, which has
 no stage cache) nothing is written.
 """
@@ -128,12 +129,21 @@ def task_label_names(run: Run) -> tuple[str, ...] | None:
 class _RecordingPolicy(QuotientPolicy):
     """A :class:`~opi_runner.quotient.QuotientPolicy` that notes each step's abstract state and
     the predicted block of the action it takes. It predicts once per step (the classifier over
-    every action is the cost of a step) and acts exactly as the plain policy: the same rng draws."""
+    every action is the cost of a step) and acts exactly as the plain policy: the same rng draws.
+    With ``most_confident`` it takes the chosen block's most confident action instead of sampling
+    one in proportion to confidence (the paper's rule): a check of the grounding, not a method."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.steps: list[tuple[int, int]] = []
+        self.most_confident = False
         self._prediction: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def action_distribution(self, obs: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        actions, weights = super().action_distribution(obs)
+        if self.most_confident:
+            return actions[[0 if weights is None else int(np.argmax(weights))]], None
+        return actions, weights
 
     def predict(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self._prediction if self._prediction is not None else super().predict(obs)
@@ -161,16 +171,28 @@ class _ActionLabels(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
+PLAN_RULES = ("sample", "most-confident")
+
+
+def replay_plan(run: Run, result: Any, names: Sequence[str], rule: str = "sample") -> str:
     """The run's planning evaluation played again (the plan stage's quotient, policy, episodes and
     seeds, so the same episodes), as markdown: its success count beside the logged one, then
     the steps per abstract state, block the policy chose and the action type the env says the
-    action was (``info["action_label"]``), most frequent first."""
+    action was (``info["action_label"]``), most frequent first. ``rule="most-confident"`` plays
+    it with the chosen block's most confident action instead of the paper's sampling."""
+    if rule not in PLAN_RULES:
+        raise ValueError(f"rule must be one of {PLAN_RULES}, got {rule!r}")
+    if "torch" in sys.modules:
+        import torch
+
+        # One state per forward pass; two threads beside busy sweeps make torch many times slower.
+        torch.set_num_threads(1)
     p = run.params
     seed, episodes = int(p["seed"]), int(p.get("plan.episodes", 50))
     policy = _RecordingPolicy.from_partition(
         result, tc=float(p["thresholds.tc"]), rng=np.random.default_rng(seed), gamma=float(p.get("plan.gamma", 0.99))
     )
+    policy.most_confident = rule == "most-confident"
     env = _ActionLabels(run_env(run))
     evaluation = evaluate(env, policy, episodes=episodes, seed=seed)
     env.close()
@@ -181,7 +203,9 @@ def replay_plan(run: Run, result: Any, names: Sequence[str]) -> str:
     ]
     logged = run.metrics.get("plan/success_rate")
     head = (
-        f"Planning replayed ({episodes} episodes, seed {seed}): {int(evaluation.successes.sum())} reached the goal"
+        "Planning replayed"
+        + (" with the chosen block's most confident action" if policy.most_confident else "")
+        + f" ({episodes} episodes, seed {seed}): {int(evaluation.successes.sum())} reached the goal"
         + (f" (the run logged a success rate of {logged:.2f})" if logged is not None else "")
         + f", {len(policy.steps)} steps:\n\n"
     )
@@ -202,9 +226,9 @@ def _entry(key: str, roots: Sequence[Path], name: str) -> Path | None:
     return next((r / key / name for r in roots if key and (r / key / name).is_file()), None)
 
 
-def run_section(run: Run, roots: Sequence[Path], plan: bool = False) -> tuple[str | None, str]:
-    """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``; with ``plan``, the
-    section ends with :func:`replay_plan`."""
+def run_section(run: Run, roots: Sequence[Path], plan: str | None = None) -> tuple[str | None, str]:
+    """``(markdown section, "")`` for a run, or ``(None, why it is skipped)``; with ``plan`` (a
+    rule of :data:`PLAN_RULES`), the section ends with :func:`replay_plan`."""
     from opi_runner.experience import TransitionStore
 
     partition = _entry(run.tags.get(PARTITION_TAG, ""), roots, "partition.pkl")
@@ -240,7 +264,7 @@ def run_section(run: Run, roots: Sequence[Path], plan: bool = False) -> tuple[st
         f"{title}\n\n{table_md(table, names, result.block_rewards)}\nBlocks that mix action types:\n\n{notes_text}\n"
     )
     if plan:
-        section += "\n" + replay_plan(run, result, names)
+        section += "\n" + replay_plan(run, result, names, plan)
     return section, ""
 
 
@@ -254,10 +278,10 @@ def _order(run: Run) -> tuple:
     )
 
 
-def report(runs: Iterable[Run], roots_of, env: str | None = None, plan: bool = False) -> tuple[str, int]:
+def report(runs: Iterable[Run], roots_of, env: str | None = None, plan: str | None = None) -> tuple[str, int]:
     """The report's markdown for ``runs`` (of ``env`` only, if given) and how many had a table;
     ``roots_of(run)`` gives the cache roots to search (:func:`cache_roots`); ``plan``: each
-    section replays the run's planning (:func:`replay_plan`)."""
+    section replays the run's planning with that rule (:func:`replay_plan`)."""
     sections, skipped = [], []
     for run in sorted(runs, key=_order):
         if "env.id" not in run.params or (env and run.params.get("env.name") != env):
@@ -281,8 +305,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", default=None, help="only the runs of this env (its name, e.g. pucks_stack3)")
     parser.add_argument(
         "--plan",
-        action="store_true",
-        help="replay each run's planning evaluation and count its steps per abstract state, block and action type",
+        nargs="?",
+        const="sample",
+        choices=PLAN_RULES,
+        help="replay each run's planning evaluation and count its steps per abstract state, block and action type; "
+        "'most-confident' replays it taking the chosen block's most confident action (default: sample, the paper's rule)",
     )
     parser.add_argument(
         "--cache-dir", type=Path, action="append", default=[], help="another stage cache to search (repeatable)"
@@ -304,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         "counts of the dataset's transitions. `python -m opi_runner.reports.blocks` wrote it.\n\n"
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"blocks_{experiment}.md"
+    # A replay by another rule than the paper's gets a file of its own beside the paper's.
+    out = args.out / f"blocks_{experiment}{'' if args.plan in (None, 'sample') else '_' + args.plan}.md"
     out.write_text(head + text)
     print(f"wrote {out} ({tables} runs with a table)")
     return 0
