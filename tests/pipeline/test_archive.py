@@ -146,9 +146,23 @@ def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() 
     from opi_runner.pipeline.tracking import cpu_tag
 
     info = "processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu avx2 avx512f amx_tile\n\nprocessor\t: 1\n"
-    assert cpu_tag(info) == {"opi.cpu": "Some CPU (avx512f, amx_tile)"}
-    assert cpu_tag("model name : Other\nflags : fpu avx2\n") == {"opi.cpu": "Other (no avx512f/amx_tile)"}
+    assert cpu_tag(info, {}) == {"opi.cpu": "Some CPU (avx512f, amx_tile)"}
+    assert cpu_tag("model name : Other\nflags : fpu avx2\n", {}) == {"opi.cpu": "Other (no avx512f/amx_tile)"}
     assert cpu_tag()["opi.cpu"] != "unknown"  # this machine's /proc/cpuinfo
+
+
+def test_the_cpu_tag_names_the_kernel_caps_set_in_the_environment() -> None:
+    """A run with torch's kernels capped says so: capped at AVX2, a CPU with AVX-512 computes
+    what one without it does, so the tag must not read as an AVX-512 run."""
+    from opi_runner.pipeline.tracking import cpu_tag
+
+    info = "model name : Some CPU\nflags : fpu avx2 avx512f\n"
+    capped = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "PATH": "/bin"}
+    assert cpu_tag(info, capped) == {
+        "opi.cpu": "Some CPU (avx512f), kernels capped by ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2"
+    }
+    assert cpu_tag(info, {"ONEDNN_MAX_CPU_ISA": "AVX2"})["opi.cpu"].endswith("capped by ONEDNN_MAX_CPU_ISA=AVX2")
+    assert cpu_tag(info, {"ATEN_CPU_CAPABILITY": ""}) == {"opi.cpu": "Some CPU (avx512f)"}
 
 
 COMMITTED = {

@@ -106,23 +106,31 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 #: CPU features that change torch's kernels (and so the float rounding of a DQN's learning).
 KERNEL_FLAGS = ("avx512f", "amx_tile")
+#: Environment variables that cap the instruction set of torch's CPU kernels (ATen's dispatch,
+#: oneDNN's convolutions); both at AVX2, a CPU with AVX-512 computes what one without it does.
+KERNEL_CAPS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
 
 
-def cpu_tag(cpuinfo: str | None = None) -> dict[str, str]:
-    """``opi.cpu``: the CPU model and which of :data:`KERNEL_FLAGS` it has (``/proc/cpuinfo``).
+def cpu_tag(cpuinfo: str | None = None, environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``opi.cpu``: the CPU model, which of :data:`KERNEL_FLAGS` it has (``/proc/cpuinfo``) and
+    the :data:`KERNEL_CAPS` set in the environment.
 
     Same config and seed give the same trial on one kind of CPU; torch takes other kernel paths
-    with AVX-512 or AMX, and a DQN's learning drifts apart from the rounding on. The tag says
-    which kind ran a run ("unknown" where ``/proc/cpuinfo`` cannot be read)."""
+    with AVX-512 or AMX, and a DQN's learning drifts apart from the rounding on, unless the
+    kernels are capped (README "Reproducibility"). The tag says which kind ran a run, and how
+    ("unknown" where ``/proc/cpuinfo`` cannot be read)."""
+    environ = os.environ if environ is None else environ
+    caps = " ".join(f"{name}={environ[name]}" for name in KERNEL_CAPS if environ.get(name))
+    suffix = f", kernels capped by {caps}" if caps else ""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
         except OSError:
-            return {"opi.cpu": "unknown"}
+            return {"opi.cpu": "unknown" + suffix}
     fields = dict((k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in cpuinfo.splitlines()) if v)
     flags = set(fields.get("flags", "").split())
     have = [f for f in KERNEL_FLAGS if f in flags] or ["no " + "/".join(KERNEL_FLAGS)]
-    return {"opi.cpu": f"{fields.get('model name', 'unknown')} ({', '.join(have)})"}
+    return {"opi.cpu": f"{fields.get('model name', 'unknown')} ({', '.join(have)}){suffix}"}
 
 
 def git_state(root: Path) -> dict[str, str]:

@@ -99,12 +99,17 @@ class Cell:
         text = mean_std(r) if len(r) else "-"
         return text if len(r) == n >= row_trials else f"{text} ({len(r)}/{n})"
 
+    @property
+    def runs_known(self) -> bool:
+        """The cell has trials and says how many steps each ran (what censoring needs)."""
+        return bool(self.steps) and len(self.steps_run) == len(self.steps)
+
     def censored(self) -> "CensoredData | None":
         """The trials as :class:`scipy.stats.CensoredData`: a miss is right-censored at the
-        steps it ran. ``None`` when there are no trials or the runs do not say how long each ran."""
+        steps it ran. ``None`` unless :attr:`runs_known`."""
         from scipy.stats import CensoredData
 
-        if not self.steps or len(self.steps_run) != len(self.steps):
+        if not self.runs_known:
             return None
         steps, ran = np.asarray(self.steps, dtype=float), np.asarray(self.steps_run, dtype=float)
         missed = ~np.isfinite(steps)
@@ -633,7 +638,7 @@ def _p_text(p: float | None) -> str:
 def _logrank_text(a: Cell, b: Cell) -> str:
     """:func:`logrank_p` as the table shows it; "none reached" where both arms ran trials that
     say how long they ran but none reached the target, so the test has no event to count."""
-    if a.censored() is not None and b.censored() is not None and not (len(a.reached) or len(b.reached)):
+    if a.runs_known and b.runs_known and not (len(a.reached) or len(b.reached)):
         return "none reached"
     return _p_text(logrank_p(a, b))
 
