@@ -17,9 +17,9 @@ has nothing to split them by. With ``--plan`` it also plays each run's planning 
 again (the same quotient, policy, seeds and episodes as the plan stage) and counts its steps per
 abstract state, block chosen and the action type the env says each action was: where a plan
 that is right in the abstract fails in the real task. ``--plan most-confident`` replays it with
-the chosen block's most confident action instead of the paper's sampling by confidence. Runs whose entries are gone, or whose task
-has no ground truth, are listed as skipped; with no table at all (e.g. a fresh clone, which has
-no stage cache) nothing is written.
+the chosen block's most confident action instead of the paper's sampling by confidence. Runs
+whose entries are gone, or whose task has no ground truth, are listed as skipped; with no table
+at all (e.g. a fresh clone, which has no stage cache) nothing is written.
 """
 
 from __future__ import annotations
