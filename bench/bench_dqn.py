@@ -1,6 +1,6 @@
 """DQN update and step throughput, this tree against a baseline commit in the same run (SPEC 8).
 
-Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D] [--compile MODE]``
+Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D] [--compile MODE] [--precision bfloat16]``
 or ``python bench/bench_dqn.py --profile [--only NAME] [--updates N]`` (where an update's time goes, per op).
 
 For each scale and each of ``--rounds`` rounds, a fresh subprocess per implementation (the
@@ -16,7 +16,9 @@ that the load of a shared machine falls on both alike. Each subprocess runs
 ``--compile MODE`` adds a third subprocess per round: this tree with both Q-networks wrapped in
 ``torch.compile(mode=MODE)`` ("default", "max-autotune-no-cudagraphs", ...), compiled during the
 warm-up (training's batch of 32 and acting's batch of one), and its speed-up over the eager
-current tree ("compile x").
+current tree ("compile x"). ``--precision bfloat16`` likewise adds this tree with
+``collect.dqn.precision=bfloat16`` (mixed precision, :class:`~opi_runner.dqn.config.DQNConfig`):
+its speed-up over the eager float32 tree ("bf16 x") and over the baseline ("bf16 base").
 
 The table gives medians over rounds, by wall clock and by process CPU time (on a busy machine
 the CPU figure is the one to compare), the speed-up of this tree over the baseline, and the load
@@ -117,15 +119,20 @@ def _layers_and_size(name: str) -> tuple[tuple[tuple[int, int, int], ...], int]:
     return config.network_layers(), env_kwargs["num_cells"] * env_kwargs["cell_size"]
 
 
-def worker(name: str, updates: int, steps: int, device: str = "cpu", compile_mode: str = "") -> dict[str, float]:
+def worker(
+    name: str, updates: int, steps: int, device: str = "cpu", compile_mode: str = "", precision: str = "float32"
+) -> dict[str, float]:
     """One measurement with whatever ``opi_runner`` is importable; milliseconds per update/step.
-    With ``compile_mode``, the online and target networks run through ``torch.compile``."""
+    With ``compile_mode``, the online and target networks run through ``torch.compile``; a
+    ``precision`` other than float32 is passed to the DQN (the baseline predates the setting)."""
     import torch as th
 
     from opi_runner.dqn import DQNConfig, collect_with_dqn
 
     th.set_num_threads(1)
     env_kwargs, network = scale_settings(name)
+    if precision != "float32":
+        network = {**network, "precision": precision}
     config = DQNConfig(total_steps=100, learning_starts=60, optimizer="adam", **network)
     _, model, _ = collect_with_dqn("opi/PucksStack2-v0", env_kwargs, config, seed=0, last_n=1, device=device)
     if compile_mode:
@@ -181,7 +188,9 @@ def extract_baseline(rev: str, into: Path) -> Path:
     return into / "src"
 
 
-def run_worker(src: Path, name: str, updates: int, steps: int, device: str, compile_mode: str = "") -> dict[str, float]:
+def run_worker(
+    src: Path, name: str, updates: int, steps: int, device: str, compile_mode: str = "", precision: str = "float32"
+) -> dict[str, float]:
     env = dict(
         os.environ,
         PYTHONPATH=os.pathsep.join(filter(None, [str(src), os.environ.get("PYTHONPATH")])),
@@ -200,6 +209,8 @@ def run_worker(src: Path, name: str, updates: int, steps: int, device: str, comp
         device,
         "--compile",
         compile_mode,
+        "--precision",
+        precision,
     ]
     out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -219,6 +230,12 @@ def main() -> None:
     parser.add_argument(
         "--compile", default="", metavar="MODE", help="also time this tree under torch.compile(mode=MODE)"
     )
+    parser.add_argument(
+        "--precision",
+        default="float32",
+        choices=("float32", "bfloat16"),
+        help="also time this tree with collect.dqn.precision=bfloat16 (mixed precision)",
+    )
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.profile:
@@ -226,7 +243,7 @@ def main() -> None:
             profile(name, args.updates)
         return
     if args.worker:
-        print(json.dumps(worker(args.worker, args.updates, args.steps, args.device, args.compile)))
+        print(json.dumps(worker(args.worker, args.updates, args.steps, args.device, args.compile, args.precision)))
         return
 
     import torch as th
@@ -241,21 +258,24 @@ def main() -> None:
         f"load average {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f}; baseline {args.baseline or 'none'}, "
         f"{args.rounds} alternating rounds of {args.updates} updates and {args.steps} steps"
         + (f"; compiled: torch.compile(mode={args.compile!r})" if args.compile else "")
+        + (f"; {args.precision}: collect.dqn.precision={args.precision}" if args.precision != "float32" else "")
     )
     head = f"{'scale':<18} {'':<9} {'update ms':>9} {'(cpu)':>7} {'updates/s':>9} {'step ms':>8} {'(cpu)':>7} {'steps/s':>8}"
     print(head)
     with tempfile.TemporaryDirectory() as tmp:
-        # kind -> (src folder, torch.compile mode)
-        sources = {"current": (ROOT / "src", "")}
+        # kind -> (src folder, torch.compile mode, precision)
+        sources = {"current": (ROOT / "src", "", "float32")}
         if args.baseline:
-            sources = {"baseline": (extract_baseline(args.baseline, Path(tmp)), ""), **sources}
+            sources = {"baseline": (extract_baseline(args.baseline, Path(tmp)), "", "float32"), **sources}
         if args.compile:
-            sources["compiled"] = (ROOT / "src", args.compile)
+            sources["compiled"] = (ROOT / "src", args.compile, "float32")
+        if args.precision != "float32":
+            sources[args.precision] = (ROOT / "src", "", args.precision)
         for name in names:
             runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in sources}
             for _ in range(args.rounds):
-                for kind, (src, mode) in sources.items():
-                    runs[kind].append(run_worker(src, name, args.updates, args.steps, args.device, mode))
+                for kind, (src, mode, precision) in sources.items():
+                    runs[kind].append(run_worker(src, name, args.updates, args.steps, args.device, mode, precision))
             medians = {kind: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for kind, rs in runs.items()}
             for kind, m in medians.items():
                 print(
@@ -268,7 +288,13 @@ def main() -> None:
                 + ", ".join(f"{kind} {gflop / (m['update_ms'] / 1e3):.0f}" for kind, m in medians.items())
             )
             # (label, slower, faster): the baseline against this tree, this tree against compiled
-            ratios = [("speed-up", "baseline", "current"), ("compile x", "current", "compiled")]
+            # and mixed precision, the baseline against mixed precision
+            ratios = [
+                ("speed-up", "baseline", "current"),
+                ("compile x", "current", "compiled"),
+                ("bf16 x", "current", "bfloat16"),
+                ("bf16 base", "baseline", "bfloat16"),
+            ]
             for label, before, after in ratios:
                 if before not in medians or after not in medians:
                     continue

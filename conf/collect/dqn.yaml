@@ -32,3 +32,6 @@ dqn:
   # Collection only: greedy episodes after training that measure the DQN's success rate
   # (collect/greedy_success_rate; share_weights transfer starts from this DQN). 0: none.
   eval_episodes: 100
+  # float32 (the paper's), or bfloat16: mixed precision, faster on CPUs with AVX-512 BF16 or
+  # AMX and on GPUs, not the same arithmetic (README, "Benchmarks").
+  precision: float32

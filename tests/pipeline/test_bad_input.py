@@ -69,6 +69,10 @@ CASES = [
     (["collect=mixed", "collect.succeed_prob=2"], "collect.succeed_prob=2.0"),
     (["collect.dqn.gamma=1.5"], "collect.dqn.gamma=1.5 is not allowed; it must be in [0, 1]"),
     (["collect.dqn.optimizer=rmsprop"], "collect.dqn.optimizer='rmsprop'"),
+    (
+        ["collect.dqn.precision=float16"],
+        "collect.dqn.precision='float16' is not allowed; it must be one of ('float32', 'bfloat16')",
+    ),
     (["collect.dqn.buffer_size=0"], "collect.dqn.buffer_size=0"),
     (["collect.dqn.second_stride=3"], "collect.dqn.second_stride=3 is not allowed; it must be 1 or 2"),
     (["collect.dqn.learning_starts=-1"], "collect.dqn.learning_starts=-1"),

@@ -37,7 +37,7 @@ _EVAL_SEED_OFFSET = 1_000_003
 
 
 def _policy_kwargs(config: DQNConfig) -> dict[str, Any]:
-    """``policy_kwargs`` for ``DQN(FCNDQNPolicy, ...)``: network layers and optimizer."""
+    """``policy_kwargs`` for ``DQN(FCNDQNPolicy, ...)``: network layers, optimizer, precision."""
     if config.optimizer == "momentum":
         optimizer_class, optimizer_kwargs = th.optim.SGD, {"momentum": config.momentum}
     else:
@@ -46,6 +46,7 @@ def _policy_kwargs(config: DQNConfig) -> dict[str, Any]:
         "conv_layers": config.network_layers(),
         "optimizer_class": optimizer_class,
         "optimizer_kwargs": optimizer_kwargs,
+        "precision": config.precision,
     }
 
 

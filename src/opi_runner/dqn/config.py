@@ -12,6 +12,8 @@ from typing import List, Optional
 from opi_runner.dqn.layers import ConvLayers, conv_layers_with_output_stride, validate_conv_layers
 
 _OPTIMIZERS = ("momentum", "adam")
+#: Number formats the Q-network may compute its convolutions in (see ``DQNConfig.precision``).
+PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,12 @@ class DQNConfig:
         apart from training) played after training to measure how well the DQN learned its
         task (``greedy_success_rate``; a ``share_weights`` transfer starts from this DQN);
         0 skips the evaluation.
+    :param precision: the number format of the Q-network's convolutions: ``"float32"`` (the
+        paper's), or ``"bfloat16"``: mixed precision, the hidden layers under ``torch.autocast``
+        with float32 weights, optimizer and Q-values (the last 1x1 layer and the upsampling stay
+        float32). On CPUs with AVX-512 BF16 or AMX (and on GPUs) that makes an update faster
+        (``bench/bench_dqn.py --precision bfloat16``); elsewhere torch emulates it, slowly.
+        Not the same arithmetic as float32: README, "Benchmarks", compares the learning.
     :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
         vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
         per transition, and one epsilon draw decides for all envs of a step; the target
@@ -80,6 +88,7 @@ class DQNConfig:
     conv_layers: Optional[List[List[int]]] = None
     explore_succeed_prob: float = 0.0
     eval_episodes: int = 0
+    precision: str = "float32"
     n_envs: int = 1
 
     def __post_init__(self) -> None:
@@ -106,6 +115,8 @@ class DQNConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         if self.optimizer not in _OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum!r}")
         for name in ("exploration_initial_eps", "exploration_final_eps", "explore_succeed_prob"):

@@ -26,6 +26,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
+from opi_runner.dqn.config import PRECISIONS
 from opi_runner.dqn.layers import PAPER_CONV_LAYERS, ConvLayers, conv_layers_with_output_stride, validate_conv_layers
 from opi_runner.memory_format import memory_format_for_channels
 
@@ -112,6 +113,10 @@ class FCNQNetwork(nn.Module):
     :param in_channels: channels of the input image (1 for the pucks world depth image).
     :param memory_format: ``None`` picks channels_last where it is safe; ``th.contiguous_format``
         forces the plain layout (tests compare the two).
+    :param precision: ``"float32"``, or ``"bfloat16"``: every layer but the last runs under
+        ``torch.autocast`` (bfloat16 convolutions and ReLUs, float32 weights and gradients);
+        the last layer and the upsampling stay float32, so Q-values (and their argmax ties)
+        keep float32's resolution. See :class:`~opi_runner.dqn.config.DQNConfig`.
     """
 
     def __init__(
@@ -120,8 +125,12 @@ class FCNQNetwork(nn.Module):
         conv_layers: Sequence[Sequence[int]] = PAPER_CONV_LAYERS,
         in_channels: int = 1,
         memory_format: th.memory_format | None = None,
+        precision: str = "float32",
     ) -> None:
         super().__init__()
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.precision = precision
         if int(image_size) < 1:
             raise ValueError(f"image_size must be >= 1, got {image_size!r}")
         if int(in_channels) < 1:
@@ -160,8 +169,15 @@ class FCNQNetwork(nn.Module):
         return size
 
     def coarse_maps(self, image: th.Tensor) -> th.Tensor:
-        """The two coarse Q-maps, shape ``(batch, 2, map_size, map_size)``."""
-        return self.body(image.contiguous(memory_format=self.memory_format))
+        """The two coarse Q-maps, shape ``(batch, 2, map_size, map_size)``, float32."""
+        x = image.contiguous(memory_format=self.memory_format)
+        if self.precision == "float32":
+            return self.body(x)
+        *hidden, last = self.body
+        with th.autocast(device_type=x.device.type, dtype=th.bfloat16):
+            for layer in hidden:
+                x = layer(x)
+        return last(x.float())
 
     def upsample(self, maps: th.Tensor) -> th.Tensor:
         """Bilinear upsampling (``align_corners=False``) of ``(batch, k, h, w)`` maps to
@@ -227,6 +243,7 @@ class FCNQValues(BasePolicy):
     :param conv_layers: see :class:`FCNQNetwork`.
     :param normalize_images: kept for SB3's interface; a float depth image is never divided
         by 255 (SB3 only normalises uint8 image spaces).
+    :param precision: see :class:`FCNQNetwork`.
     """
 
     action_space: spaces.Discrete
@@ -237,10 +254,11 @@ class FCNQValues(BasePolicy):
         action_space: spaces.Discrete,
         conv_layers: Sequence[Sequence[int]] = PAPER_CONV_LAYERS,
         normalize_images: bool = False,
+        precision: str = "float32",
     ) -> None:
         size, channels = _check_spaces(observation_space, action_space)
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
-        self.fcn = FCNQNetwork(size, conv_layers, in_channels=channels)
+        self.fcn = FCNQNetwork(size, conv_layers, in_channels=channels, precision=precision)
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
         """Q-values ``(batch, S*S)`` of a batch of SB3 observations."""
@@ -259,7 +277,7 @@ class FCNQValues(BasePolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(conv_layers=self.fcn.conv_layers)
+        data.update(conv_layers=self.fcn.conv_layers, precision=self.fcn.precision)
         return data
 
 
@@ -281,6 +299,7 @@ class FCNDQNPolicy(DQNPolicy):
     :param normalize_images: see :class:`FCNQValues`.
     :param optimizer_class: the optimizer (the paper: ``torch.optim.SGD`` with momentum 0.9).
     :param optimizer_kwargs: its keyword arguments besides the learning rate.
+    :param precision: the networks' number format, see :class:`FCNQNetwork`.
     """
 
     q_net: FCNQValues
@@ -295,10 +314,12 @@ class FCNDQNPolicy(DQNPolicy):
         normalize_images: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        precision: str = "float32",
     ) -> None:
         _check_spaces(observation_space, action_space)
         # Set before DQNPolicy.__init__, which builds the networks through make_q_net().
         self.conv_layers = validate_conv_layers(conv_layers)
+        self.precision = precision
         if optimizer_class in _FOREACH_OPTIMIZERS:
             # One fused kernel for all parameters instead of a few ops per parameter: the same update.
             optimizer_kwargs = {"fused": True, **(optimizer_kwargs or {})}
@@ -319,6 +340,7 @@ class FCNDQNPolicy(DQNPolicy):
             self.action_space,
             conv_layers=self.conv_layers,
             normalize_images=self.normalize_images,
+            precision=self.precision,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -330,6 +352,7 @@ class FCNDQNPolicy(DQNPolicy):
             normalize_images=self.normalize_images,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
+            precision=self.precision,
         )
 
 

@@ -16,6 +16,7 @@ from opi_runner.pipeline.stages.common import (
     StageResult,
     config_dict,
     dqn_config,
+    dqn_dict,
     env_dict,
     episode_series,
     make_env,
@@ -27,7 +28,9 @@ from opi_runner.progress import interactive as show_progress
 def collect_key(cfg: RunConfig) -> str:
     """Cache key of the collect stage: the env, the collector (only its own settings) and the seed."""
     spec = {"env": env_dict(cfg.env), "collect": config_dict(cfg.collect), "seed": cfg.seed}
-    if cfg.collect.name != "dqn":
+    if cfg.collect.name == "dqn":
+        spec["collect"]["dqn"] = dqn_dict(cfg.collect.dqn)
+    else:
         spec["collect"].pop("dqn")
     if cfg.collect.name != "mixed":
         spec["collect"].pop("succeed_prob")

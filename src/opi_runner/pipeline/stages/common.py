@@ -96,6 +96,15 @@ def env_dict(env_cfg: EnvConfig) -> dict[str, Any]:
     return settings
 
 
+def dqn_dict(dqn: Any) -> dict[str, Any]:
+    """DQN settings as a cache key holds them: ``precision`` only when it is not float32, so
+    the entries made before the setting existed (all float32) stay valid."""
+    settings = config_dict(dqn)
+    if settings["precision"] == "float32":
+        settings.pop("precision")
+    return settings
+
+
 def episode_series(rewards: np.ndarray, done: np.ndarray) -> dict[str, list[float]]:
     """Per-episode return and length, keyed by the environment step at which each ended."""
     ends = np.flatnonzero(done)

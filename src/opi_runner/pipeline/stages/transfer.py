@@ -9,7 +9,7 @@ from typing import Any
 
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import RunConfig
-from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, env_dict
+from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, dqn_dict, env_dict
 from opi_runner.pipeline.stages.partition import load_partition
 from opi_runner.progress import interactive as show_progress
 
@@ -29,10 +29,10 @@ def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str
         for name in ("name", "source"):
             settings.pop(name)
         # The target task's DQN: the collection's settings with the transfer budget.
-        dqn = config_dict(dqn_config(cfg, cfg.transfer.steps))
+        dqn = dqn_dict(dqn_config(cfg, cfg.transfer.steps))
         return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
     # The collection's DQN settings, as these keys always held them (finished trials stay valid).
-    spec = {"transfer": settings, "dqn": config_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
+    spec = {"transfer": settings, "dqn": dqn_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
     assert collected_key is not None  # share-weights and options read the source's collection
     if cfg.transfer.method == "share_weights":
         return stage_key("transfer", spec, {"collect": collected_key})
