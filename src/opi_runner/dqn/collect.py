@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import asdict
 from typing import Any
 
@@ -61,7 +62,7 @@ def make_dqn(
     :param device: torch device, ``"auto"`` picks CUDA when available.
     :param dqn_class: ``DQN`` or a subclass with the same constructor.
     """
-    return dqn_class(
+    model = dqn_class(
         FCNDQNPolicy,
         env,
         learning_rate=config.learning_rate,
@@ -83,6 +84,18 @@ def make_dqn(
         device=device,
         verbose=0,
     )
+    if config.precision == "bfloat16" and model.device.type == "cpu" and not native_cpu_bfloat16():
+        warnings.warn(
+            "precision='bfloat16' on a CPU without AVX-512 BF16 or AMX (or with oneDNN capped below them): "
+            "torch emulates bfloat16 there, slower than float32",
+            stacklevel=2,
+        )
+    return model
+
+
+def native_cpu_bfloat16() -> bool:
+    """Whether oneDNN computes bfloat16 convolutions natively on this CPU (AVX-512 BF16, AMX)."""
+    return bool(th.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 class GuidedExplorationDQN(DQN):
