@@ -22,7 +22,7 @@ OUT ?= results
 FROZEN_MULTIRUN = scripts/frozen.sh $(CURDIR)/$(PY) run.py -m tracking.uri=$(TRACKING_URI)
 REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) --out $(OUT) --tracking-uri $(TRACKING_URI)
 
-.PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 blocks-world-budget
+.PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 reproduce-precision report-precision blocks-world-budget
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -38,6 +38,8 @@ help:
 	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the store and results/runs/ (no job runs)"
 	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
 	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the store and results/runs/ (no job runs)"
+	@echo "make reproduce-precision SCALE=... the DQN in float32 and bfloat16, same seeds, results/precision.*"
+	@echo "make report-precision SCALE=...   rebuild the precision files from the store and results/runs/"
 	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks_world_budget.*"
 
 install: $(STAMP)
@@ -108,6 +110,14 @@ reproduce-fig5: install
 
 report-fig5: install
 	$(call REPORT,fig5)
+
+# The DQN's learning in float32 against mixed precision (collect.dqn.precision=bfloat16).
+reproduce-precision: install
+	$(FROZEN_MULTIRUN) +sweep=precision_$(SCALE) tracking.experiment=precision-$(SCALE) $(OVERRIDES); \
+	status=$$?; $(call REPORT,precision) && exit $$status
+
+report-precision: install
+	$(call REPORT,precision)
 
 # Figure 3: 100 online runs (python run.py env=blocks_world +experiment=fig3 seed=i each).
 # FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe.*

@@ -119,7 +119,9 @@ def test_every_numeric_setting_refuses_minus_one_naming_its_key(key: str) -> Non
 def test_the_numeric_settings_are_all_found() -> None:
     assert {"collect.dqn.gamma", "classifier.drn.filters", "thresholds.ta", "plan.gamma", "seed"} <= set(NUMERIC)
     assert {
-        f"collect.dqn.{f.name}" for f in dataclasses.fields(DQNConfig) if f.name not in ("conv_layers", "optimizer", "precision")
+        f"collect.dqn.{f.name}"
+        for f in dataclasses.fields(DQNConfig)
+        if f.name not in ("conv_layers", "optimizer", "precision")
     } <= set(NUMERIC)
 
 

@@ -587,11 +587,17 @@ def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
 def test_float32_dqns_keep_the_cache_keys_they_had_before_the_precision_setting() -> None:
     """``collect.dqn.precision`` came later: a float32 DQN's keys are the ones computed before it
     existed (commit 0656631), so its datasets and trials stay valid; bfloat16 gets its own."""
-    assert _stage_keys("options") == ("collect-4b6afb140bc42a86", "partition-dd2c4de3a0b51471", "transfer-6bcdb67ddce436af")
+    assert _stage_keys("options") == (
+        "collect-4b6afb140bc42a86",
+        "partition-dd2c4de3a0b51471",
+        "transfer-6bcdb67ddce436af",
+    )
     assert _transfer_key("stack2_to_stack3", "baseline") == "transfer-5800d55f450be8d3"
     mixed = _stage_keys("options", "collect.dqn.precision=bfloat16")
     assert all(new != old for new, old in zip(mixed, _stage_keys("options")))
-    assert _transfer_key("stack2_to_stack3", "baseline", "collect.dqn.precision=bfloat16") != "transfer-5800d55f450be8d3"
+    assert (
+        _transfer_key("stack2_to_stack3", "baseline", "collect.dqn.precision=bfloat16") != "transfer-5800d55f450be8d3"
+    )
 
 
 def test_the_drn_budget_of_an_env_reaches_only_the_partition_key() -> None:

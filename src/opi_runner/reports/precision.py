@@ -1,0 +1,218 @@
+"""Does a bfloat16 DQN learn what a float32 one does? ``collect.dqn.precision`` side by side.
+
+The DQN collection jobs of ``multirun_templates/sweep/precision_<scale>.yaml`` (each task x both
+precisions x seeds, ``make reproduce-precision``) train the same DQN from the same seed in
+float32 and in mixed precision (:class:`~opi_runner.dqn.config.DQNConfig`). Per task and
+precision: the greedy success rate after training (``collect/greedy_success_rate``), the
+rewarded transitions of the dataset OPI gets, the steps until 80% of a 50-episode window of
+training episodes reached the goal (Table 1's metric on the collection's own episodes), and
+the job's wall time; Welch's t-test between the precisions where both have two seeds or more.
+
+Writes ``precision.md``, ``precision.csv`` and ``precision.png`` (training success over a
+50-episode window, mean over seeds, one curve per precision, a panel per task) under ``--out``.
+
+    python -m opi_runner.reports.precision --scale small
+"""
+
+from __future__ import annotations
+
+import csv
+import statistics
+import sys
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from opi_runner.reports.markdown import md_table
+from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.transfer.metrics import steps_to_success_rate
+
+PRECISION = "collect.dqn.precision"
+#: A run is one (task, precision, seed); the latest run of each counts.
+POINT = ("env.name", PRECISION, "seed")
+EPISODES = "collect/episode_reward"
+WINDOW, RATE = 50, 0.8
+PRECISIONS = ("float32", "bfloat16")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One collection job: what it learned and how long it took."""
+
+    env: str
+    precision: str
+    seed: int
+    greedy_success: float
+    rewarded: float
+    steps_to_80: int | None
+    seconds: float
+    #: (end step, succeeded) of every training episode
+    episodes: tuple[tuple[int, bool], ...]
+
+
+def trials(runs: Iterable[Run]) -> list[Trial]:
+    """The finished collection jobs among ``runs`` (the sweep's parent run and jobs of other
+    stages have no greedy success rate), the latest per task, precision and seed."""
+    found = []
+    for run in latest_per([r for r in runs if "collect/greedy_success_rate" in r.metrics], POINT):
+        # Pucks world rewards only the goal: an episode succeeded when it earned a reward.
+        episodes = tuple((step, value > 0) for step, value in run.history.get(EPISODES, []))
+        found.append(
+            Trial(
+                env=run.params["env.name"],
+                # Runs before the setting existed were float32.
+                precision=run.params.get(PRECISION, "float32"),
+                seed=int(run.params["seed"]),
+                greedy_success=run.metrics["collect/greedy_success_rate"],
+                rewarded=run.metrics.get("collect/rewarded_transitions", float("nan")),
+                steps_to_80=steps_to_success_rate([s for s, _ in episodes], [h for _, h in episodes], WINDOW, RATE),
+                seconds=run.metrics.get("job/seconds", float("nan")),
+                episodes=episodes,
+            )
+        )
+    return sorted(found, key=lambda t: (t.env, PRECISIONS.index(t.precision), t.seed))
+
+
+def _mean_sd(values: Sequence[float]) -> str:
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.fmean(values):.2f} +- {statistics.stdev(values):.2f}"
+
+
+def welch_p(a: Sequence[float], b: Sequence[float]) -> float:
+    """Welch's two-sided t-test p-value; NaN with fewer than two values on a side. Two constant
+    sides (no variance: seeds that all reached the same rate) give 1 when equal, 0 when not."""
+    from scipy.stats import ttest_ind
+
+    if len(a) < 2 or len(b) < 2:
+        return float("nan")
+    if len(set(a)) == 1 and len(set(b)) == 1:
+        return float(a[0] == b[0])
+    return float(ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
+    """One row per task and precision: seeds, the means +- sd, Welch p against float32."""
+    table = []
+    for env in sorted({t.env for t in found}):
+        by_precision = {p: [t for t in found if t.env == env and t.precision == p] for p in PRECISIONS}
+        for precision, group in by_precision.items():
+            if not group:
+                continue
+            reference = by_precision["float32"]
+            reached = [t.steps_to_80 for t in group if t.steps_to_80 is not None]
+            compare = precision != "float32" and reference
+            table.append(
+                {
+                    "env": env,
+                    "precision": precision,
+                    "seeds": str(len(group)),
+                    "greedy_success": _mean_sd([t.greedy_success for t in group]),
+                    "p_greedy": f"{welch_p([t.greedy_success for t in reference], [t.greedy_success for t in group]):.2f}"
+                    if compare
+                    else "",
+                    "rewarded_transitions": _mean_sd([t.rewarded for t in group]),
+                    "p_rewarded": f"{welch_p([t.rewarded for t in reference], [t.rewarded for t in group]):.2f}"
+                    if compare
+                    else "",
+                    "steps_to_80": f"{_mean_sd(reached)} ({len(reached)} of {len(group)})",
+                    "median_seconds": f"{statistics.median(t.seconds for t in group):.0f}",
+                }
+            )
+    return table
+
+
+HEADER = {
+    "env": "task",
+    "precision": "precision",
+    "seeds": "seeds",
+    "greedy_success": "greedy success",
+    "p_greedy": "p (Welch)",
+    "rewarded_transitions": "rewarded transitions",
+    "p_rewarded": "p (Welch)",
+    "steps_to_80": "steps to 80% (reached)",
+    "median_seconds": "median job s",
+}
+
+
+def success_curve(episodes: Sequence[tuple[int, bool]], grid: np.ndarray) -> np.ndarray:
+    """Success rate of the last ``WINDOW`` training episodes ended by each step of ``grid``
+    (NaN before the first full window)."""
+    ends = np.array([s for s, _ in episodes], dtype=np.int64)
+    hits = np.array([h for _, h in episodes], dtype=np.float64)
+    rates = np.convolve(hits, np.ones(WINDOW) / WINDOW, mode="valid") if len(hits) >= WINDOW else np.array([])
+    done = np.searchsorted(ends, grid, side="right")  # episodes ended by each grid step
+    curve = np.full(len(grid), np.nan)
+    full = done >= WINDOW
+    curve[full] = rates[done[full] - WINDOW]
+    return curve
+
+
+def write_outputs(found: Sequence[Trial], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    table = rows(found)
+    with open(out / "precision.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(HEADER))
+        writer.writeheader()
+        writer.writerows(table)
+    lines = ["| " + " | ".join(row[k] for k in HEADER) + " |" for row in table]
+    per_seed = [
+        f"| {t.env} | {t.precision} | {t.seed} | {t.greedy_success:.2f} | {t.rewarded:.0f} | "
+        f"{t.steps_to_80 if t.steps_to_80 is not None else '-'} | {t.seconds:.0f} |"
+        for t in found
+    ]
+    (out / "precision.md").write_text(
+        "DQN collection, float32 against mixed precision (bfloat16), same seeds "
+        "(`python -m opi_runner.reports.precision`).\n\n"
+        + md_table(list(HEADER.values()), lines)
+        + "\nPer seed:\n\n"
+        + md_table(["task", "precision", "seed", "greedy success", "rewarded", "steps to 80%", "job s"], per_seed)
+    )
+    envs = sorted({t.env for t in found})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        group = [t for t in found if t.env == env]
+        last = max((t.episodes[-1][0] for t in group if t.episodes), default=1)
+        grid = np.linspace(0, last, 200).astype(np.int64)
+        for precision in PRECISIONS:
+            curves = [success_curve(t.episodes, grid) for t in group if t.precision == precision and t.episodes]
+            if not curves:
+                continue
+            stacked = np.vstack(curves)
+            with warnings.catch_warnings():  # steps before any seed's first full window
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ax.plot(grid, np.nanmean(stacked, axis=0), label=f"{precision} ({len(curves)} seeds)")
+                low, high = np.nanmin(stacked, axis=0), np.nanmax(stacked, axis=0)
+            ax.fill_between(grid, low, high, alpha=0.2)
+        ax.axhline(RATE, color="grey", linestyle=":", linewidth=1)
+        ax.set(title=env, xlabel="training step", ylabel=f"success, last {WINDOW} episodes", ylim=(-0.02, 1.02))
+        ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "precision.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = report_parser(__doc__)
+    args = parser.parse_args(argv)
+    experiment = args.experiment or f"precision-{args.scale}"
+    found = trials(report_runs(args.tracking_uri, experiment, (EPISODES,), parsed_archive(args, experiment)))
+    if not found:
+        raise SystemExit(f"error: no finished DQN collection job in {experiment!r}")
+    write_outputs(found, args.out)
+    print(f"wrote {args.out}/precision.csv, precision.md and precision.png ({len(found)} jobs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

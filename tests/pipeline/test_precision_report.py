@@ -1,0 +1,81 @@
+"""The precision report: float32 against bfloat16 DQN collections, read from MLflow."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+from fake_store import make_store
+
+from opi_runner.reports import precision
+
+
+def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes: list[bool], **extra) -> dict:
+    params = {"env.name": env, "seed": seed, **({"collect.dqn.precision": dtype} if dtype else {})}
+    # One episode every 10 steps; reward 10 at the goal.
+    history = {precision.EPISODES: [(10 * (i + 1), 10.0 * hit) for i, hit in enumerate(successes)]}
+    metrics = {"collect/greedy_success_rate": greedy, "collect/rewarded_transitions": sum(successes), "job/seconds": 30}
+    return {"params": params, "metrics": {**metrics, **extra}, "history": history}
+
+
+def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
+    late, early = [False] * 60 + [True] * 60, [False] * 20 + [True] * 100  # 80% of 50 at episode 100 / 60
+    runs = [
+        _collection("pucks_stack2", None, 0, 0.9, late),  # before the setting: float32
+        _collection("pucks_stack2", "float32", 1, 1.0, late),
+        _collection("pucks_stack2", "bfloat16", 0, 0.8, early),
+        _collection("pucks_stack2", "bfloat16", 1, 0.6, early),
+        _collection("pucks_stack2", "bfloat16", 1, 0.7, early),  # seed 1 again, later: it counts
+        _collection("pucks_stack3", "bfloat16", 0, 0.2, [False] * 80),  # never reaches 80%
+        {"params": {"env.name": "pucks_stack2"}, "metrics": {}},  # the sweep's parent run
+    ]
+    uri = make_store(tmp_path, "precision-smoke", runs)
+    out = tmp_path / "out"
+    assert precision.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "precision.csv")))
+    got = [(r["env"], r["precision"], r["seeds"], r["greedy_success"], r["steps_to_80"]) for r in rows]
+    assert got == [
+        ("pucks_stack2", "float32", "2", "0.95 +- 0.07", "1000.00 +- 0.00 (2 of 2)"),
+        ("pucks_stack2", "bfloat16", "2", "0.75 +- 0.07", "600.00 +- 0.00 (2 of 2)"),
+        ("pucks_stack3", "bfloat16", "1", "0.20", "- (0 of 1)"),
+    ]
+    assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # nothing to compare with
+    assert float(rows[1]["p_greedy"]) == pytest.approx(0.1, abs=0.05)
+    assert rows[1]["p_rewarded"] == "0.00"  # 60 rewarded in every float32 run, 100 in every bfloat16 one
+    assert "| pucks_stack3 | bfloat16 | 0 | 0.20 | 0 | - | 30 |" in (out / "precision.md").read_text()
+    assert (out / "precision.png").stat().st_size > 10_000
+
+
+def test_welch_needs_two_seeds_a_side() -> None:
+    assert math.isnan(precision.welch_p([1.0], [1.0, 2.0]))
+    assert precision.welch_p([1.0, 1.0], [1.0, 1.0]) == 1.0
+    assert precision.welch_p([1.0, 1.0], [2.0, 2.0]) == 0.0
+    assert precision.welch_p([0.0, 0.1, 0.05], [0.9, 1.0, 0.95]) < 0.01
+
+
+def test_the_curve_is_the_last_windows_success_rate() -> None:
+    episodes = [(10 * (i + 1), i % 2 == 0) for i in range(100)]  # every other episode succeeds
+    curve = precision.success_curve(episodes, np.array([0, 490, 500, 1000]))
+    assert np.isnan(curve[:2]).all()  # fewer than 50 episodes ended
+    np.testing.assert_allclose(curve[2:], [0.5, 0.5])
+
+
+@pytest.mark.slow
+def test_precision_smoke_multirun_then_report(runner, tmp_path) -> None:
+    """`make reproduce-precision SCALE=smoke`: both precisions' collections, then the report."""
+    runner("-m", "+sweep=precision_smoke", "tracking.experiment=precision-smoke")
+    out = tmp_path / "results"
+    assert precision.main(["--scale", "smoke", "--tracking-uri", runner.uri, "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "precision.csv")))
+    assert [(r["env"], r["precision"], r["seeds"]) for r in rows] == [
+        ("pucks_stack2", "float32", "1"),
+        ("pucks_stack2", "bfloat16", "1"),
+    ]
+    greedy = {
+        k.data.params["collect.dqn.precision"]: k.data.metrics["collect/greedy_success_rate"]
+        for k in runner.runs("precision-smoke")
+        if "collect/greedy_success_rate" in k.data.metrics
+    }
+    assert [float(r["greedy_success"]) for r in rows] == [round(greedy["float32"], 2), round(greedy["bfloat16"], 2)]
