@@ -84,7 +84,7 @@ bench: install
 	$(PY) bench/bench_envs.py
 	$(PY) bench/bench_opi.py
 	$(PY) bench/bench_drn.py
-	$(PY) bench/bench_dqn.py
+	$(PY) bench/bench_dqn.py --precision bfloat16
 	$(PY) bench/bench_startup.py --baseline 3f828ea
 	time $(PY) run.py -m +experiment=fig3 +sweep=fig3_paper tracking.enabled=false cache_dir=$$(mktemp -d) >/dev/null
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The prepared GPU check of the Table 1 issue (#12), for a GPU machine lent through the device
 # tool: the card, then one DQN update's and one transfer step's time at paper scale (112x112,
-# the paper's network) on it, this tree alone (that machine has no git history for a baseline).
+# the paper's network) on it, in float32 and in mixed precision (bfloat16), this tree alone (that
+# machine has no git history for a baseline).
 #
 # The lent machine has torch but not gymnasium, stable-baselines3 or omegaconf, and cannot reach
 # a package index. So, here first (pip and the registry), once:
@@ -44,5 +45,5 @@ mkdir -p "$out"
 if [ "$device" = cuda ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/card.txt"
 fi
-python3 bench/bench_dqn.py --baseline '' --device "$device" --only "112x112" --rounds 3 --updates 200 --steps 100 \
+python3 bench/bench_dqn.py --baseline '' --device "$device" --only "112x112" --rounds 3 --updates 200 --steps 100 --precision bfloat16 \
   | tee "$out/bench_dqn_$device.txt"
