@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import csv
-import math
 
 import numpy as np
 import pytest
 from fake_store import make_store
 
 from opi_runner.reports import precision
+from opi_runner.reports.stats import welch_p
 
 
 def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes: list[bool], **extra) -> dict:
@@ -41,7 +41,7 @@ def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
         ("pucks_stack2", "bfloat16", "2", "0.75 +- 0.07", "600.00 +- 0.00 (2 of 2)"),
         ("pucks_stack3", "bfloat16", "1", "0.20", "- (0 of 1)"),
     ]
-    assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # nothing to compare with
+    assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # float32 itself; no float32 for stack 3
     assert float(rows[1]["p_greedy"]) == pytest.approx(0.1, abs=0.05)
     assert rows[1]["p_rewarded"] == "0.00"  # 60 rewarded in every float32 run, 100 in every bfloat16 one
     assert "| pucks_stack3 | bfloat16 | 0 | 0.20 | 0 | - | 30 |" in (out / "precision.md").read_text()
@@ -49,10 +49,10 @@ def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
 
 
 def test_welch_needs_two_seeds_a_side() -> None:
-    assert math.isnan(precision.welch_p([1.0], [1.0, 2.0]))
-    assert precision.welch_p([1.0, 1.0], [1.0, 1.0]) == 1.0
-    assert precision.welch_p([1.0, 1.0], [2.0, 2.0]) == 0.0
-    assert precision.welch_p([0.0, 0.1, 0.05], [0.9, 1.0, 0.95]) < 0.01
+    assert welch_p([1.0], [1.0, 2.0]) is None
+    assert welch_p([1.0, 1.0], [1.0, 1.0]) == 1.0
+    assert welch_p([1.0, 1.0], [2.0, 2.0]) == 0.0
+    assert welch_p([0.0, 0.1, 0.05], [0.9, 1.0, 0.95]) < 0.01
 
 
 def test_the_curve_is_the_last_windows_success_rate() -> None:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from opi_runner.reports.markdown import md_table
+from opi_runner.reports.stats import welch_p
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.metrics import steps_to_success_rate
 
@@ -84,16 +85,10 @@ def _mean_sd(values: Sequence[float]) -> str:
     return f"{statistics.fmean(values):.2f} +- {statistics.stdev(values):.2f}"
 
 
-def welch_p(a: Sequence[float], b: Sequence[float]) -> float:
-    """Welch's two-sided t-test p-value; NaN with fewer than two values on a side. Two constant
-    sides (no variance: seeds that all reached the same rate) give 1 when equal, 0 when not."""
-    from scipy.stats import ttest_ind
-
-    if len(a) < 2 or len(b) < 2:
-        return float("nan")
-    if len(set(a)) == 1 and len(set(b)) == 1:
-        return float(a[0] == b[0])
-    return float(ttest_ind(a, b, equal_var=False).pvalue)
+def _p_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> str:
+    """Welch's P of ``field`` between two precisions' seeds ("n/a": under two seeds a side)."""
+    p = welch_p([getattr(t, field) for t in reference], [getattr(t, field) for t in group])
+    return "n/a" if p is None else f"{p:.2f}"
 
 
 def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
@@ -113,13 +108,9 @@ def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
                     "precision": precision,
                     "seeds": str(len(group)),
                     "greedy_success": _mean_sd([t.greedy_success for t in group]),
-                    "p_greedy": f"{welch_p([t.greedy_success for t in reference], [t.greedy_success for t in group]):.2f}"
-                    if compare
-                    else "",
+                    "p_greedy": _p_text(reference, group, "greedy_success") if compare else "",
                     "rewarded_transitions": _mean_sd([t.rewarded for t in group]),
-                    "p_rewarded": f"{welch_p([t.rewarded for t in reference], [t.rewarded for t in group]):.2f}"
-                    if compare
-                    else "",
+                    "p_rewarded": _p_text(reference, group, "rewarded") if compare else "",
                     "steps_to_80": f"{_mean_sd(reached)} ({len(reached)} of {len(group)})",
                     "median_seconds": f"{statistics.median(t.seconds for t in group):.0f}",
                 }

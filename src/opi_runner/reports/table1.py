@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from opi_runner.reports import stats
 from opi_runner.reports.markdown import md_section, md_table
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.config import TransferConfig
@@ -133,13 +134,8 @@ class Cell:
 
 def welch_p(a: Cell, b: Cell) -> float | None:
     """Two-sided Welch's t-test P over the trials that reached the target (the paper's test),
-    ``None`` with fewer than two such trials in either cell."""
-    from scipy.stats import ttest_ind
-
-    x, y = a.reached, b.reached
-    if len(x) < 2 or len(y) < 2:
-        return None
-    return float(ttest_ind(x, y, equal_var=False).pvalue)
+    ``None`` with fewer than two such trials in either cell (:func:`~opi_runner.reports.stats.welch_p`)."""
+    return stats.welch_p(a.reached, b.reached)
 
 
 def logrank_result(a: Cell, b: Cell) -> Any:
