@@ -147,7 +147,11 @@ def test_the_cpu_tag_names_the_model_and_the_flags_that_change_torchs_kernels() 
 
     info = "processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu avx2 avx512f amx_tile\n\nprocessor\t: 1\n"
     assert cpu_tag(info, {}) == {"opi.cpu": "Some CPU (avx512f, amx_tile)"}
-    assert cpu_tag("model name : Other\nflags : fpu avx2\n", {}) == {"opi.cpu": "Other (no avx512f/amx_tile)"}
+    bf16 = "model name : Zen\nflags : avx2 avx512_bf16 avx512f\n"
+    assert cpu_tag(bf16, {}) == {"opi.cpu": "Zen (avx512f, avx512_bf16)"}
+    assert cpu_tag("model name : Other\nflags : fpu avx2\n", {}) == {
+        "opi.cpu": "Other (no avx512f/avx512_bf16/amx_tile)"
+    }
     assert cpu_tag()["opi.cpu"] != "unknown"  # this machine's /proc/cpuinfo
 
 

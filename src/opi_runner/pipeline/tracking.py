@@ -104,8 +104,9 @@ def config_hash(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-#: CPU features that change torch's kernels (and so the float rounding of a DQN's learning).
-KERNEL_FLAGS = ("avx512f", "amx_tile")
+#: CPU features that change torch's kernels (and so the float rounding of a DQN's learning);
+#: AVX-512 BF16 and AMX also decide whether ``collect.dqn.precision=bfloat16`` is native or emulated.
+KERNEL_FLAGS = ("avx512f", "avx512_bf16", "amx_tile")
 #: Environment variables that cap the instruction set of torch's CPU kernels (ATen's dispatch,
 #: oneDNN's convolutions); both at AVX2, a CPU with AVX-512 computes what one without it does.
 KERNEL_CAPS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
