@@ -37,9 +37,9 @@ def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
     rows = list(csv.DictReader(open(out / "precision.csv")))
     got = [(r["env"], r["precision"], r["seeds"], r["greedy_success"], r["steps_to_80"]) for r in rows]
     assert got == [
-        ("pucks_stack2", "float32", "2", "0.95 +- 0.07", "1000.00 +- 0.00 (2 of 2)"),
-        ("pucks_stack2", "bfloat16", "2", "0.75 +- 0.07", "600.00 +- 0.00 (2 of 2)"),
-        ("pucks_stack3", "bfloat16", "1", "0.20", "- (0 of 1)"),
+        ("pucks_stack2", "float32", "2", "0.950 +- 0.071", "1000 +- 0 (2 of 2)"),
+        ("pucks_stack2", "bfloat16", "2", "0.750 +- 0.071", "600 +- 0 (2 of 2)"),
+        ("pucks_stack3", "bfloat16", "1", "0.200", "- (0 of 1)"),
     ]
     assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # float32 itself; no float32 for stack 3
     assert float(rows[1]["p_greedy"]) == pytest.approx(0.1, abs=0.05)
@@ -78,4 +78,4 @@ def test_precision_smoke_multirun_then_report(runner, tmp_path) -> None:
         for k in runner.runs("precision-smoke")
         if "collect/greedy_success_rate" in k.data.metrics
     }
-    assert [float(r["greedy_success"]) for r in rows] == [round(greedy["float32"], 2), round(greedy["bfloat16"], 2)]
+    assert [float(r["greedy_success"]) for r in rows] == [round(greedy["float32"], 3), round(greedy["bfloat16"], 3)]

@@ -77,12 +77,12 @@ def trials(runs: Iterable[Run]) -> list[Trial]:
     return sorted(found, key=lambda t: (t.env, PRECISIONS.index(t.precision), t.seed))
 
 
-def _mean_sd(values: Sequence[float]) -> str:
+def _mean_sd(values: Sequence[float], digits: int) -> str:
     if not values:
         return "-"
     if len(values) == 1:
-        return f"{values[0]:.2f}"
-    return f"{statistics.fmean(values):.2f} +- {statistics.stdev(values):.2f}"
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.fmean(values):.{digits}f} +- {statistics.stdev(values):.{digits}f}"
 
 
 def _p_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> str:
@@ -107,11 +107,11 @@ def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
                     "env": env,
                     "precision": precision,
                     "seeds": str(len(group)),
-                    "greedy_success": _mean_sd([t.greedy_success for t in group]),
+                    "greedy_success": _mean_sd([t.greedy_success for t in group], 3),
                     "p_greedy": _p_text(reference, group, "greedy_success") if compare else "",
-                    "rewarded_transitions": _mean_sd([t.rewarded for t in group]),
+                    "rewarded_transitions": _mean_sd([t.rewarded for t in group], 0),
                     "p_rewarded": _p_text(reference, group, "rewarded") if compare else "",
-                    "steps_to_80": f"{_mean_sd(reached)} ({len(reached)} of {len(group)})",
+                    "steps_to_80": f"{_mean_sd(reached, 0)} ({len(reached)} of {len(group)})",
                     "median_seconds": f"{statistics.median(t.seconds for t in group):.0f}",
                 }
             )
