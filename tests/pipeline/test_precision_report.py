@@ -13,7 +13,8 @@ from opi_runner.reports.stats import welch_p
 
 
 def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes: list[bool], **extra) -> dict:
-    params = {"env.name": env, "seed": seed, **({"collect.dqn.precision": dtype} if dtype else {})}
+    params = {"env.name": env, "seed": seed, "collect.dqn.exploration_steps": 200}
+    params.update({"collect.dqn.precision": dtype} if dtype else {})
     # One episode every 10 steps; reward 10 at the goal.
     history = {precision.EPISODES: [(10 * (i + 1), 10.0 * hit) for i, hit in enumerate(successes)]}
     metrics = {"collect/greedy_success_rate": greedy, "collect/rewarded_transitions": sum(successes), "job/seconds": 30}
@@ -21,7 +22,9 @@ def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes
 
 
 def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
-    late, early = [False] * 60 + [True] * 60, [False] * 20 + [True] * 100  # 80% of 50 at episode 100 / 60
+    # Epsilon reaches its floor at step 200, after episode 20: of the 100 episodes after it, late
+    # succeeds from episode 61 (80% of 50 in a row by episode 100, step 1000), early from 21 (step 700).
+    late, early = [False] * 60 + [True] * 60, [False] * 20 + [True] * 100
     runs = [
         _collection("pucks_stack2", None, 0, 0.9, late),  # before the setting: float32
         _collection("pucks_stack2", "float32", 1, 1.0, late),
@@ -35,16 +38,19 @@ def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
     out = tmp_path / "out"
     assert precision.main(["--scale", "smoke", "--tracking-uri", uri, "--out", str(out)]) == 0
     rows = list(csv.DictReader(open(out / "precision.csv")))
-    got = [(r["env"], r["precision"], r["seeds"], r["greedy_success"], r["steps_to_80"]) for r in rows]
-    assert got == [
-        ("pucks_stack2", "float32", "2", "0.950 +- 0.071", "1000 +- 0 (2 of 2)"),
-        ("pucks_stack2", "bfloat16", "2", "0.750 +- 0.071", "600 +- 0 (2 of 2)"),
-        ("pucks_stack3", "bfloat16", "1", "0.200", "- (0 of 1)"),
+    got = [
+        (r["env"], r["precision"], r["seeds"], r["greedy_success"], r["floor_success"], r["steps_to_80"]) for r in rows
     ]
+    assert got == [
+        ("pucks_stack2", "float32", "2", "0.950 +- 0.071", "0.600 +- 0.000", "1000 +- 0 (2 of 2)"),
+        ("pucks_stack2", "bfloat16", "2", "0.750 +- 0.071", "1.000 +- 0.000", "700 +- 0 (2 of 2)"),
+        ("pucks_stack3", "bfloat16", "1", "0.200", "0.000", "- (0 of 1)"),
+    ]
+    assert rows[1]["p_floor"] == "0.00"
     assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # float32 itself; no float32 for stack 3
     assert float(rows[1]["p_greedy"]) == pytest.approx(0.1, abs=0.05)
     assert rows[1]["p_rewarded"] == "0.00"  # 60 rewarded in every float32 run, 100 in every bfloat16 one
-    assert "| pucks_stack3 | bfloat16 | 0 | 0.20 | 0 | - | 30 |" in (out / "precision.md").read_text()
+    assert "| pucks_stack3 | bfloat16 | 0 | 0.20 | 0 | 0.000 | - | 30 |" in (out / "precision.md").read_text()
     assert (out / "precision.png").stat().st_size > 10_000
 
 

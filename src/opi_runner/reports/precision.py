@@ -4,12 +4,15 @@ The DQN collection jobs of ``multirun_templates/sweep/precision_<scale>.yaml`` (
 precisions x seeds, ``make reproduce-precision``) train the same DQN from the same seed in
 float32 and in mixed precision (:class:`~opi_runner.dqn.config.DQNConfig`). Per task and
 precision: the greedy success rate after training (``collect/greedy_success_rate``), the
-rewarded transitions of the dataset OPI gets, the steps until 80% of a 50-episode window of
-training episodes reached the goal (Table 1's metric on the collection's own episodes), and
-the job's wall time; Welch's t-test between the precisions where both have two seeds or more.
+rewarded transitions of the dataset OPI gets, and, over the training episodes that ended once
+epsilon was at its floor (after ``collect.dqn.exploration_steps``: before that, exploration
+decides, and at ``scale=small`` its state-changing actions succeed by themselves), their success
+rate and the step at which 50 of them in a row first reached 80% (Table 1's metric); the job's
+wall time; Welch's t-test between the precisions where both have two seeds or more.
 
 Writes ``precision.md``, ``precision.csv`` and ``precision.png`` (training success over a
-50-episode window, mean over seeds, one curve per precision, a panel per task) under ``--out``.
+50-episode window, mean and range over seeds, one curve per precision, a panel per task, the
+end of the exploration schedule dashed) under ``--out``.
 
     python -m opi_runner.reports.precision --scale small
 """
@@ -48,8 +51,13 @@ class Trial:
     seed: int
     greedy_success: float
     rewarded: float
+    #: success rate of the training episodes that ended after the exploration schedule
+    floor_success: float
+    #: step at which 80% of 50 such episodes in a row first succeeded (None: never)
     steps_to_80: int | None
     seconds: float
+    #: env steps of the exploration schedule (epsilon at its floor after them)
+    annealed: int
     #: (end step, succeeded) of every training episode
     episodes: tuple[tuple[int, bool], ...]
 
@@ -61,6 +69,8 @@ def trials(runs: Iterable[Run]) -> list[Trial]:
     for run in latest_per([r for r in runs if "collect/greedy_success_rate" in r.metrics], POINT):
         # Pucks world rewards only the goal: an episode succeeded when it earned a reward.
         episodes = tuple((step, value > 0) for step, value in run.history.get(EPISODES, []))
+        annealed = int(run.params.get("collect.dqn.exploration_steps", 0))
+        at_floor = [(step, hit) for step, hit in episodes if step > annealed]
         found.append(
             Trial(
                 env=run.params["env.name"],
@@ -69,8 +79,10 @@ def trials(runs: Iterable[Run]) -> list[Trial]:
                 seed=int(run.params["seed"]),
                 greedy_success=run.metrics["collect/greedy_success_rate"],
                 rewarded=run.metrics.get("collect/rewarded_transitions", float("nan")),
-                steps_to_80=steps_to_success_rate([s for s, _ in episodes], [h for _, h in episodes], WINDOW, RATE),
+                floor_success=float(np.mean([h for _, h in at_floor])) if at_floor else float("nan"),
+                steps_to_80=steps_to_success_rate([s for s, _ in at_floor], [h for _, h in at_floor], WINDOW, RATE),
                 seconds=run.metrics.get("job/seconds", float("nan")),
+                annealed=annealed,
                 episodes=episodes,
             )
         )
@@ -111,6 +123,8 @@ def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
                     "p_greedy": _p_text(reference, group, "greedy_success") if compare else "",
                     "rewarded_transitions": _mean_sd([t.rewarded for t in group], 0),
                     "p_rewarded": _p_text(reference, group, "rewarded") if compare else "",
+                    "floor_success": _mean_sd([t.floor_success for t in group], 3),
+                    "p_floor": _p_text(reference, group, "floor_success") if compare else "",
                     "steps_to_80": f"{_mean_sd(reached, 0)} ({len(reached)} of {len(group)})",
                     "median_seconds": f"{statistics.median(t.seconds for t in group):.0f}",
                 }
@@ -126,7 +140,9 @@ HEADER = {
     "p_greedy": "p (Welch)",
     "rewarded_transitions": "rewarded transitions",
     "p_rewarded": "p (Welch)",
-    "steps_to_80": "steps to 80% (reached)",
+    "floor_success": "training success at the epsilon floor",
+    "p_floor": "p (Welch)",
+    "steps_to_80": "steps to 80% at the floor (reached)",
     "median_seconds": "median job s",
 }
 
@@ -158,7 +174,7 @@ def write_outputs(found: Sequence[Trial], out: Path) -> None:
         writer.writerows(table)
     lines = ["| " + " | ".join(row[k] for k in HEADER) + " |" for row in table]
     per_seed = [
-        f"| {t.env} | {t.precision} | {t.seed} | {t.greedy_success:.2f} | {t.rewarded:.0f} | "
+        f"| {t.env} | {t.precision} | {t.seed} | {t.greedy_success:.2f} | {t.rewarded:.0f} | {t.floor_success:.3f} | "
         f"{t.steps_to_80 if t.steps_to_80 is not None else '-'} | {t.seconds:.0f} |"
         for t in found
     ]
@@ -167,7 +183,19 @@ def write_outputs(found: Sequence[Trial], out: Path) -> None:
         "(`python -m opi_runner.reports.precision`).\n\n"
         + md_table(list(HEADER.values()), lines)
         + "\nPer seed:\n\n"
-        + md_table(["task", "precision", "seed", "greedy success", "rewarded", "steps to 80%", "job s"], per_seed)
+        + md_table(
+            [
+                "task",
+                "precision",
+                "seed",
+                "greedy success",
+                "rewarded",
+                "success at the floor",
+                "steps to 80%",
+                "job s",
+            ],
+            per_seed,
+        )
     )
     envs = sorted({t.env for t in found})
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
@@ -186,6 +214,8 @@ def write_outputs(found: Sequence[Trial], out: Path) -> None:
                 low, high = np.nanmin(stacked, axis=0), np.nanmax(stacked, axis=0)
             ax.fill_between(grid, low, high, alpha=0.2)
         ax.axhline(RATE, color="grey", linestyle=":", linewidth=1)
+        for annealed in {t.annealed for t in group if t.annealed}:
+            ax.axvline(annealed, color="grey", linestyle="--", linewidth=1)
         ax.set(title=env, xlabel="training step", ylabel=f"success, last {WINDOW} episodes", ylim=(-0.02, 1.02))
         ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
