@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from opi_runner.dqn.config import PRECISIONS
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.stats import welch_p
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
@@ -39,7 +40,6 @@ PRECISION = "collect.dqn.precision"
 POINT = ("env.name", PRECISION, "seed")
 EPISODES = "collect/episode_reward"
 WINDOW, RATE = 50, 0.8
-PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
