@@ -16,6 +16,16 @@ _OPTIMIZERS = ("momentum", "adam")
 PRECISIONS = ("float32", "bfloat16")
 
 
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`.
+
+    :raises ValueError: any other value, naming the allowed ones.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return precision
+
+
 @dataclass(frozen=True)
 class DQNConfig:
     """Hyperparameters of the paper's DQN (SPEC 2), for collection and transfer alike.
@@ -115,8 +125,7 @@ class DQNConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         if self.optimizer not in _OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        check_precision(self.precision)
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum!r}")
         for name in ("exploration_initial_eps", "exploration_final_eps", "explore_succeed_prob"):

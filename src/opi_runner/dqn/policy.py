@@ -26,7 +26,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
-from opi_runner.dqn.config import PRECISIONS
+from opi_runner.dqn.config import check_precision
 from opi_runner.dqn.layers import PAPER_CONV_LAYERS, ConvLayers, conv_layers_with_output_stride, validate_conv_layers
 from opi_runner.memory_format import memory_format_for_channels
 
@@ -128,9 +128,7 @@ class FCNQNetwork(nn.Module):
         precision: str = "float32",
     ) -> None:
         super().__init__()
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        self.precision = precision
+        self.precision = check_precision(precision)
         if int(image_size) < 1:
             raise ValueError(f"image_size must be >= 1, got {image_size!r}")
         if int(in_channels) < 1:
