@@ -1,7 +1,8 @@
 """DQN update and step throughput, this tree against a baseline commit in the same run (SPEC 8).
 
 Usage: ``python bench/bench_dqn.py [--baseline REV] [--rounds N] [--only NAME] [--updates N] [--steps N] [--device D] [--compile MODE] [--precision bfloat16]``
-or ``python bench/bench_dqn.py --profile [--only NAME] [--updates N]`` (where an update's time goes, per op).
+or ``python bench/bench_dqn.py --profile [--only NAME] [--updates N]`` (where an update's time goes, per op,
+and each convolution's GFLOP/s on its own against a matrix product's: how near the compute limit it runs).
 
 For each scale and each of ``--rounds`` rounds, a fresh subprocess per implementation (the
 baseline commit's ``src/``, extracted with ``git archive``, then this tree's), alternating, so
@@ -178,6 +179,55 @@ def profile(name: str, updates: int, top: int = 15) -> None:
         print(
             f"  {event.key:<40} {event.self_cpu_time_total / 1e3 / updates:>7.2f} ms  {event.count / updates:>5.1f} calls"
         )
+    print(f"{name}: each convolution of the online network alone, batch 32 (GFLOP/s against the GEMM ceiling):")
+    for label, forward_ms, forward_rate, both_ms, both_rate in convolution_rates(model.q_net.fcn):
+        print(
+            f"  {label:<24} forward {forward_ms:>6.2f} ms {forward_rate:>6.1f} GFLOP/s   "
+            f"forward+backward {both_ms:>6.2f} ms {both_rate:>6.1f} GFLOP/s"
+        )
+    print(f"  a 2048^2 fp32 matrix product on one thread: {gemm_gflops():.1f} GFLOP/s")
+
+
+def convolution_rates(network, batch: int = 32, repeats: int = 50) -> list[tuple[str, float, float, float, float]]:
+    """(layer, forward ms, its GFLOP/s, forward+backward ms, its GFLOP/s) of each k x k
+    convolution of ``network`` (an :class:`~opi_runner.dqn.policy.FCNQNetwork`) on its own, in
+    the network's memory format, on the activations a random image gives it. Backward computes
+    the weight gradient and, but for the first layer (whose input is the image), the input's."""
+    import torch as th
+
+    th.set_num_threads(1)
+    x = th.rand(batch, network.in_channels, network.image_size, network.image_size)
+    x = x.contiguous(memory_format=network.memory_format)
+    found = []
+    for index, layer in enumerate(network.body):
+        if getattr(layer, "kernel", 1) > 1:
+            out_channels, in_channels, kernel, _ = layer.conv.weight.shape
+            with th.no_grad():
+                out = layer(x)
+            macs = out.shape[0] * out.shape[2] * out.shape[3] * out_channels * in_channels * kernel * kernel
+            source = x.detach().requires_grad_(index > 0)
+
+            def forward() -> None:
+                with th.no_grad():
+                    layer(source)
+
+            def forward_backward() -> None:
+                layer(source).sum().backward()
+
+            rates = []
+            for fn, flop in ((forward, 2 * macs), (forward_backward, 2 * macs * (3 if index > 0 else 2))):
+                for _ in range(5):
+                    fn()
+                start = time.perf_counter()
+                for _ in range(repeats):
+                    fn()
+                seconds = (time.perf_counter() - start) / repeats
+                rates += [1e3 * seconds, flop / seconds / 1e9]
+            label = f"{in_channels}->{out_channels} {kernel}x{kernel} /{layer.stride} at {x.shape[-1]}"
+            found.append((label, *rates))
+        with th.no_grad():
+            x = layer(x)
+    return found
 
 
 def extract_baseline(rev: str, into: Path) -> Path:

@@ -9,7 +9,7 @@ import pytest
 from fake_store import make_store
 
 from opi_runner.reports import precision
-from opi_runner.reports.stats import welch_p
+from opi_runner.reports.stats import welch_difference, welch_p
 
 
 def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes: list[bool], **extra) -> dict:
@@ -49,6 +49,12 @@ def test_the_report_pairs_the_precisions_per_task(tmp_path) -> None:
     assert rows[1]["p_floor"] == "0.00"
     assert rows[0]["p_greedy"] == "" and rows[2]["p_greedy"] == ""  # float32 itself; no float32 for stack 3
     assert float(rows[1]["p_greedy"]) == pytest.approx(0.1, abs=0.05)
+    # bfloat16 minus float32, with Welch's interval: constant floor rates pin it; greedy rates do not.
+    assert rows[1]["diff_floor"] == "+0.400 [+0.400, +0.400]"
+    difference, low, high = welch_difference([0.9, 1.0], [0.8, 0.7])
+    assert rows[1]["diff_greedy"] == f"{difference:+.3f} [{low:+.3f}, {high:+.3f}]"
+    assert difference == pytest.approx(-0.2) and low < difference < high < 0.3
+    assert rows[0]["diff_greedy"] == "" and rows[2]["diff_floor"] == ""
     assert rows[1]["p_rewarded"] == "0.00"  # 60 rewarded in every float32 run, 100 in every bfloat16 one
     assert "| pucks_stack3 | bfloat16 | 0 | 0.20 | 0 | 0.000 | - | 30 |" in (out / "precision.md").read_text()
     assert (out / "precision.png").stat().st_size > 10_000
@@ -59,6 +65,21 @@ def test_welch_needs_two_seeds_a_side() -> None:
     assert welch_p([1.0, 1.0], [1.0, 1.0]) == 1.0
     assert welch_p([1.0, 1.0], [2.0, 2.0]) == 0.0
     assert welch_p([0.0, 0.1, 0.05], [0.9, 1.0, 0.95]) < 0.01
+    assert welch_difference([1.0], [1.0, 2.0]) is None
+    assert welch_difference([1.0, 1.0], [3.0, 3.0]) == (2.0, 2.0, 2.0)
+
+
+def test_the_difference_interval_is_welchs() -> None:
+    from scipy.stats import t
+
+    # Equal variances (5/3) and sizes: standard error sqrt(2 * 5/3 / 4), Welch's df = 6.
+    difference, low, high = welch_difference([0.0, 1.0, 2.0, 3.0], [2.0, 3.0, 4.0, 5.0])
+    half = t.ppf(0.975, 6) * np.sqrt(2 * (5 / 3) / 4)
+    assert (difference, low, high) == pytest.approx((2.0, 2.0 - half, 2.0 + half))
+    # Wider at 99%, and the P value is below 0.05 exactly when the 95% interval leaves out 0.
+    _, low99, high99 = welch_difference([0.0, 1.0, 2.0, 3.0], [2.0, 3.0, 4.0, 5.0], confidence=0.99)
+    assert low99 < low and high99 > high
+    assert (welch_p([0.0, 1.0, 2.0, 3.0], [2.0, 3.0, 4.0, 5.0]) < 0.05) == (low > 0)
 
 
 def test_the_curve_is_the_last_windows_success_rate() -> None:

@@ -8,7 +8,9 @@ rewarded transitions of the dataset OPI gets, and, over the training episodes th
 epsilon was at its floor (after ``collect.dqn.exploration_steps``: before that, exploration
 decides, and at ``scale=small`` its state-changing actions succeed by themselves), their success
 rate and the step at which 50 of them in a row first reached 80% (Table 1's metric); the job's
-wall time; Welch's t-test between the precisions where both have two seeds or more.
+wall time; Welch's t-test between the precisions where both have two seeds or more, and for the
+two success rates the difference to float32 with its 95% confidence interval (how large a
+difference the seeds still allow when the test finds none).
 
 Writes ``precision.md``, ``precision.csv`` and ``precision.png`` (training success over a
 50-episode window, mean and range over seeds, one curve per precision, a panel per task, the
@@ -31,7 +33,7 @@ import numpy as np
 
 from opi_runner.dqn.config import PRECISIONS
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.stats import welch_p
+from opi_runner.reports.stats import welch_difference, welch_p
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.metrics import steps_to_success_rate
 
@@ -103,6 +105,15 @@ def _p_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> s
     return "n/a" if p is None else f"{p:.2f}"
 
 
+def _difference_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> str:
+    """``field``'s mean in ``group`` minus float32's, with its 95% Welch interval."""
+    found = welch_difference([getattr(t, field) for t in reference], [getattr(t, field) for t in group])
+    if found is None:
+        return "n/a"
+    difference, low, high = found
+    return f"{difference:+.3f} [{low:+.3f}, {high:+.3f}]"
+
+
 def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
     """One row per task and precision: seeds, the means +- sd, Welch p against float32."""
     table = []
@@ -121,10 +132,12 @@ def rows(found: Sequence[Trial]) -> list[dict[str, str]]:
                     "seeds": str(len(group)),
                     "greedy_success": _mean_sd([t.greedy_success for t in group], 3),
                     "p_greedy": _p_text(reference, group, "greedy_success") if compare else "",
+                    "diff_greedy": _difference_text(reference, group, "greedy_success") if compare else "",
                     "rewarded_transitions": _mean_sd([t.rewarded for t in group], 0),
                     "p_rewarded": _p_text(reference, group, "rewarded") if compare else "",
                     "floor_success": _mean_sd([t.floor_success for t in group], 3),
                     "p_floor": _p_text(reference, group, "floor_success") if compare else "",
+                    "diff_floor": _difference_text(reference, group, "floor_success") if compare else "",
                     "steps_to_80": f"{_mean_sd(reached, 0)} ({len(reached)} of {len(group)})",
                     "median_seconds": f"{statistics.median(t.seconds for t in group):.0f}",
                 }
@@ -138,10 +151,12 @@ HEADER = {
     "seeds": "seeds",
     "greedy_success": "greedy success",
     "p_greedy": "p (Welch)",
+    "diff_greedy": "vs float32 [95% CI]",
     "rewarded_transitions": "rewarded transitions",
     "p_rewarded": "p (Welch)",
     "floor_success": "training success at the epsilon floor",
     "p_floor": "p (Welch)",
+    "diff_floor": "vs float32 [95% CI]",
     "steps_to_80": "steps to 80% at the floor (reached)",
     "median_seconds": "median job s",
 }
