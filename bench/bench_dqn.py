@@ -192,10 +192,10 @@ def convolution_rates(network, batch: int = 32, repeats: int = 50) -> list[tuple
     """(layer, forward ms, its GFLOP/s, forward+backward ms, its GFLOP/s) of each k x k
     convolution of ``network`` (an :class:`~opi_runner.dqn.policy.FCNQNetwork`) on its own, in
     the network's memory format, on the activations a random image gives it. Backward computes
-    the weight gradient and, but for the first layer (whose input is the image), the input's."""
+    the weight gradient and, but for the first layer (whose input is the image), the input's;
+    on torch's threads as they are set (:func:`profile`: one)."""
     import torch as th
 
-    th.set_num_threads(1)
     x = th.rand(batch, network.in_channels, network.image_size, network.image_size)
     x = x.contiguous(memory_format=network.memory_format)
     found = []

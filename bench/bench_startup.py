@@ -12,7 +12,7 @@ busy machine the CPU figure is the one to compare. Last, one ``python -X importt
 this tree lists the top-level imports that cost the most (cumulative, as Python measures them),
 and the floor: the same number of bare interpreters that import only the job's third-party
 modules (those that run imported at the top level: hydra, mlflow's store, scikit-learn, ...),
-which no change to this project's code can go below.
+which no change to this project's code can go below, and each package's share of it alone.
 """
 
 from __future__ import annotations
@@ -116,6 +116,27 @@ def import_floor(modules: list[str], runs: int) -> tuple[float, float]:
     return statistics.median(w for w, _ in rows), statistics.median(c for _, c in rows)
 
 
+#: Modules that come with another package's import, timed with it (top-level name -> package).
+COMES_WITH = {
+    "hydra_plugins": "hydra",
+    "antlr4": "hydra",
+    "omegaconf": "hydra",
+    "sqlalchemy": "mlflow",
+    "alembic": "mlflow",
+    "pyspark": "mlflow",
+    "PIL": "matplotlib",
+}
+
+
+def by_package(modules: list[str]) -> dict[str, list[str]]:
+    """``modules`` grouped by the package that brings them (:data:`COMES_WITH`), in import order."""
+    groups: dict[str, list[str]] = {}
+    for module in modules:
+        root = module.split(".")[0]
+        groups.setdefault(COMES_WITH.get(root, root), []).append(module)
+    return groups
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="timed runs per tree")
@@ -154,6 +175,14 @@ def main() -> None:
         f"floor: a bare interpreter importing the job's {len(modules)} third-party modules, median wall {wall:6.2f} s   CPU {cpu:6.2f} s"
     )
     print(f"  ({', '.join(modules)})")
+    # Each package alone (shared dependencies such as numpy count in each, so these add up to more).
+    alone = {package: import_floor(group, args.runs)[0] for package, group in by_package(modules).items()}
+    bare = import_floor([], args.runs)[0]
+    print(
+        "  each package alone, median wall: "
+        + ", ".join(f"{package} {seconds:.2f} s" for package, seconds in alone.items())
+        + f"; the interpreter itself {bare:.2f} s"
+    )
     load = os.getloadavg()
     print(f"load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 

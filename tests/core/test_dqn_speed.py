@@ -127,15 +127,21 @@ def test_first_200_losses_match_the_reference_update(monkeypatch):
     assert not np.allclose(metrics["loss"][:20], metrics["loss"][-20:])  # the losses do move
 
 
-def test_the_benchmarks_flop_count_is_the_networks():
-    """bench/bench_dqn.py reports GFLOP/s from this count: 0.79 GFLOP per slim update, 8.8 at paper scale."""
+def _bench(name: str):
+    """A script of bench/ as a module."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[2] / "bench" / "bench_dqn.py"
-    spec = importlib.util.spec_from_file_location("bench_dqn", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    path = Path(__file__).resolve().parents[2] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_benchmarks_flop_count_is_the_networks():
+    """bench/bench_dqn.py reports GFLOP/s from this count: 0.79 GFLOP per slim update, 8.8 at paper scale."""
+    bench = _bench("bench_dqn")
     layers, size = bench._layers_and_size("56x56 slim net")
     assert layers == SLIM and size == 56
     assert bench.update_gflop(layers, size) == pytest.approx(0.787, abs=1e-3)
@@ -143,3 +149,29 @@ def test_the_benchmarks_flop_count_is_the_networks():
     # forward plus the weight gradient (no input gradient for the first layer).
     assert bench.update_gflop(((16, 8, 4),), 56) == pytest.approx(2 * 32 * 14 * 14 * 16 * 64 * 3 / 1e9)
     assert bench.update_gflop(*bench._layers_and_size("112x112 paper net")) == pytest.approx(8.84, abs=0.01)
+
+
+def test_the_per_convolution_rates_count_each_layers_flop():
+    """``bench_dqn.py --profile``'s table: each k x k layer once, its FLOP over its measured time."""
+    bench = _bench("bench_dqn")
+    network = FCNQNetwork(16, ((4, 4, 2), (8, 3, 1), (8, 1, 1), (2, 1, 1)))
+    rows = bench.convolution_rates(network, batch=2, repeats=2)
+    assert [label for label, *_ in rows] == ["1->4 4x4 /2 at 16", "4->8 3x3 /1 at 8"]  # not the 1x1 layers
+    # Forward: 2 x outputs x filters x inputs x k^2; backward adds the weight gradient, and the
+    # input's too but for the first layer, whose input is the image.
+    macs = [2 * 8 * 8 * 4 * 1 * 16, 2 * 8 * 8 * 8 * 4 * 9]
+    for (_, forward_ms, forward_rate, both_ms, both_rate), mac, passes in zip(rows, macs, (2, 3)):
+        assert forward_rate * forward_ms * 1e6 == pytest.approx(2 * mac)
+        assert both_rate * both_ms * 1e6 == pytest.approx(2 * mac * passes)
+
+
+def test_the_startup_floor_groups_modules_by_the_package_that_brings_them():
+    groups = _bench("bench_startup").by_package(
+        ["hydra", "antlr4.LL1Analyzer", "mlflow", "sqlalchemy.dialects.sqlite", "sklearn.tree", "PIL.GifImagePlugin"]
+    )
+    assert groups == {
+        "hydra": ["hydra", "antlr4.LL1Analyzer"],
+        "mlflow": ["mlflow", "sqlalchemy.dialects.sqlite"],
+        "sklearn": ["sklearn.tree"],
+        "matplotlib": ["PIL.GifImagePlugin"],
+    }

@@ -1,4 +1,4 @@
-"""The reports' significance test: Welch's t-test, as the paper's Table 1 uses it."""
+"""The reports' significance test: Welch's t-test, as the paper's Table 1 uses it, and its interval."""
 
 from __future__ import annotations
 
