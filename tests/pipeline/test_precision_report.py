@@ -6,10 +6,12 @@ import csv
 
 import numpy as np
 import pytest
+import yaml
 from fake_store import make_store
 
 from opi_runner.reports import precision
 from opi_runner.reports.stats import welch_difference, welch_p
+from opi_runner.reports.store import finished_runs as store_runs
 
 
 def _collection(env: str, dtype: str | None, seed: int, greedy: float, successes: list[bool], **extra) -> dict:
@@ -90,7 +92,7 @@ def test_the_curve_is_the_last_windows_success_rate() -> None:
 
 
 @pytest.mark.slow
-def test_precision_smoke_multirun_then_report(runner, tmp_path) -> None:
+def test_precision_smoke_multirun_then_report(runner, tmp_path, monkeypatch) -> None:
     """`make reproduce-precision SCALE=smoke`: both precisions' collections, then the report."""
     runner("-m", "+sweep=precision_smoke", "tracking.experiment=precision-smoke")
     out = tmp_path / "results"
@@ -106,3 +108,32 @@ def test_precision_smoke_multirun_then_report(runner, tmp_path) -> None:
         if "collect/greedy_success_rate" in k.data.metrics
     }
     assert [float(r["greedy_success"]) for r in rows] == [round(greedy["float32"], 3), round(greedy["bfloat16"], 3)]
+
+    # scripts/reevaluate_dqn.py finds both saved DQNs in the run's cache and evaluates each in both precisions.
+    script = _script("reevaluate_dqn")
+    table = tmp_path / "reevaluated.md"
+    args = ["--experiment", "precision-smoke", "--tracking-uri", runner.uri, "--caches", str(runner.tmp / "cache")]
+    assert script.main([*args, "--episodes", "3", "--out", str(table)]) == 0
+    text = table.read_text()
+    assert "| pucks_stack2 | float32 | 1 | " in text and "| pucks_stack2 | bfloat16 | 1 | " in text
+    run = next(r for r in store_runs(runner.uri, "precision-smoke") if "collect/greedy_success_rate" in r.metrics)
+    model = script.find_model(run, tmp_path / "elsewhere", [runner.tmp / "cache"])
+    assert model == runner.tmp / "cache" / run.tags["opi.cache.collect"] / "dqn.zip"
+    env = {k.removeprefix("env.kwargs."): yaml.safe_load(v) for k, v in run.params.items() if k.startswith("env.kwargs.")}
+    once = script.reevaluate(model, run.params["env.id"], env, 3, seed=0)
+    assert set(once) == {"float32", "bfloat16"} and once == script.reevaluate(model, run.params["env.id"], env, 3, seed=0)
+    # Without the cache folder, and with a checkout that has no cache of its own, there is nothing to evaluate.
+    monkeypatch.setenv("OPI_PROJECT_ROOT", str(tmp_path / "elsewhere"))
+    with pytest.raises(SystemExit, match="no DQN collection run of 'precision-smoke' with a saved model"):
+        script.main([*args[:4], "--episodes", "3"])
+
+
+def _script(name: str):
+    """``scripts/<name>.py`` loaded by path (scripts are no package)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

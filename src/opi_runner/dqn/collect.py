@@ -34,7 +34,7 @@ from opi_runner.experience import TransitionStore
 # Loss and epsilon series are thinned to about this many points (MLflow logs each one).
 _SERIES_POINTS = 1000
 # The evaluation env's seed is the run's seed plus this: never an env seed training used.
-_EVAL_SEED_OFFSET = 1_000_003
+EVAL_SEED_OFFSET = 1_000_003
 
 
 def _policy_kwargs(config: DQNConfig) -> dict[str, Any]:
@@ -351,7 +351,7 @@ def collect_with_dqn(
     )
     wall = time.perf_counter() - start
 
-    success_rate = greedy_success_rate(model, env_id, env_kwargs, config.eval_episodes, seed=seed + _EVAL_SEED_OFFSET)
+    success_rate = greedy_success_rate(model, env_id, env_kwargs, config.eval_episodes, seed=seed + EVAL_SEED_OFFSET)
     store = recorder.store()
     spec = vec_env.envs[0].unwrapped.spec  # type: ignore[attr-defined]
     store.env_id = env_id
