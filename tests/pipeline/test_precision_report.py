@@ -119,9 +119,13 @@ def test_precision_smoke_multirun_then_report(runner, tmp_path, monkeypatch) -> 
     run = next(r for r in store_runs(runner.uri, "precision-smoke") if "collect/greedy_success_rate" in r.metrics)
     model = script.find_model(run, tmp_path / "elsewhere", [runner.tmp / "cache"])
     assert model == runner.tmp / "cache" / run.tags["opi.cache.collect"] / "dqn.zip"
-    env = {k.removeprefix("env.kwargs."): yaml.safe_load(v) for k, v in run.params.items() if k.startswith("env.kwargs.")}
+    env = {
+        k.removeprefix("env.kwargs."): yaml.safe_load(v) for k, v in run.params.items() if k.startswith("env.kwargs.")
+    }
     once = script.reevaluate(model, run.params["env.id"], env, 3, seed=0)
-    assert set(once) == {"float32", "bfloat16"} and once == script.reevaluate(model, run.params["env.id"], env, 3, seed=0)
+    assert set(once) == {"float32", "bfloat16"} and once == script.reevaluate(
+        model, run.params["env.id"], env, 3, seed=0
+    )
     # Without the cache folder, and with a checkout that has no cache of its own, there is nothing to evaluate.
     monkeypatch.setenv("OPI_PROJECT_ROOT", str(tmp_path / "elsewhere"))
     with pytest.raises(SystemExit, match="no DQN collection run of 'precision-smoke' with a saved model"):
