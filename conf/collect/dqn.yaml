@@ -33,5 +33,6 @@ dqn:
   # (collect/greedy_success_rate; share_weights transfer starts from this DQN). 0: none.
   eval_episodes: 100
   # float32 (the paper's), or bfloat16: mixed precision, faster on CPUs with AVX-512 BF16 or
-  # AMX and on GPUs, not the same arithmetic (README, "Benchmarks").
+  # AMX and on GPUs, not the same arithmetic: its greedy policies are worse on 3-puck stacking
+  # (README, "The DQN in mixed precision"; check a task with make reproduce-precision).
   precision: float32

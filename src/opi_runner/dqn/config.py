@@ -71,7 +71,8 @@ class DQNConfig:
         with float32 weights, optimizer and Q-values (the last 1x1 layer and the upsampling stay
         float32). On CPUs with AVX-512 BF16 or AMX (and on GPUs) that makes an update faster
         (``bench/bench_dqn.py --precision bfloat16``); elsewhere torch emulates it, slowly.
-        Not the same arithmetic as float32: README, "Benchmarks", compares the learning.
+        Not the same arithmetic as float32, nor the same learning: on 3-puck stacking its greedy
+        policies succeed less often (README, "The DQN in mixed precision").
     :param n_envs: parallel envs (SB3 ``DummyVecEnv``). SB3 counts ``train_freq`` in
         vectorised steps, so with ``n_envs > 1`` there are ``gradient_steps / n_envs`` updates
         per transition, and one epsilon draw decides for all envs of a step; the target
