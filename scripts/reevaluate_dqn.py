@@ -5,8 +5,8 @@ Usage: ``python scripts/reevaluate_dqn.py [--experiment precision-small] [--env 
 
 Every finished DQN collection run names its stage-cache entry (tag ``opi.cache.collect``) and its
 commit (``git.commit``); its ``dqn.zip`` is looked up in the cache folders given by ``--caches``,
-then in the frozen snapshot of that commit (``scripts/frozen.sh``), then in this checkout's. Each model is evaluated greedily as the
-collection stage does it (:func:`~opi_runner.dqn.collect.greedy_success_rate`, the same
+then in the frozen snapshot of that commit (``scripts/frozen.sh``), then in this checkout's.
+Each model is evaluated greedily as the collection stage does it (:func:`~opi_runner.dqn.collect.greedy_success_rate`, the same
 evaluation seed), once with its hidden layers in float32 and once in bfloat16
 (:class:`~opi_runner.dqn.policy.FCNQNetwork`'s ``precision``). So a difference between the
 precisions of ``make reproduce-precision`` is told apart: in the trained weights (it stays when
@@ -23,17 +23,29 @@ import argparse
 import statistics
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import yaml
 
 from opi_runner.dqn.config import PRECISIONS, check_precision
 from opi_runner.project import project_root, snapshot_dir, stage_cache
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.stats import welch_difference, welch_p
+from opi_runner.reports.stats import difference_text, welch_p
 from opi_runner.reports.store import Run, finished_runs, latest_per
 
 GREEDY = "collect/greedy_success_rate"
 PRECISION = "collect.dqn.precision"
+
+
+class Trial(NamedTuple):
+    """One saved DQN: its task, training precision and seed, the greedy success its job logged,
+    and the success evaluated again acting in each precision."""
+
+    env: str
+    trained: str
+    seed: int
+    logged: float
+    acting: dict[str, float]
 
 
 def find_model(run: Run, root: Path, caches: list[Path]) -> Path | None:
@@ -82,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
 
     runs = [r for r in finished_runs(args.tracking_uri, args.experiment) if GREEDY in r.metrics]
     runs = [r for r in runs if not args.env or r.params["env.name"] == args.env]
-    trials, missing = [], []
+    trials: list[Trial] = []
+    missing: list[str] = []
     for run in latest_per(runs, ("env.name", PRECISION, "seed")):
         model = find_model(run, root, args.caches)
         if model is None:
@@ -94,12 +107,17 @@ def main(argv: list[str] | None = None) -> int:
             if k.startswith("env.kwargs.")
         }
         seed = int(run.params["seed"])
-        again = reevaluate(model, run.params["env.id"], kwargs, args.episodes, seed)
-        trained = run.params.get(PRECISION, "float32")
-        trials.append((run.params["env.name"], trained, seed, run.metrics[GREEDY], again))
+        trial = Trial(
+            env=run.params["env.name"],
+            trained=run.params.get(PRECISION, "float32"),
+            seed=seed,
+            logged=run.metrics[GREEDY],
+            acting=reevaluate(model, run.params["env.id"], kwargs, args.episodes, seed),
+        )
+        trials.append(trial)
         print(
-            f"{trials[-1][0]} {trained} seed {seed}: logged {run.metrics[GREEDY]:.2f}, "
-            + ", ".join(f"{p} {v:.2f}" for p, v in again.items()),
+            f"{trial.env} {trial.trained} seed {seed}: logged {trial.logged:.2f}, "
+            + ", ".join(f"{p} {v:.2f}" for p, v in trial.acting.items()),
             flush=True,
         )
     if missing:
@@ -110,19 +128,19 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     lines = []
-    for env in sorted({t[0] for t in trials}):
-        acting = {p: [t[4]["float32"] for t in trials if t[0] == env and t[1] == p] for p in PRECISIONS}
+    for env in sorted({t.env for t in trials}):
+        # Both acting in float32: what each training precision's weights do.
+        in_float32 = {p: [t.acting["float32"] for t in trials if t.env == env and t.trained == p] for p in PRECISIONS}
         for trained in PRECISIONS:
-            group = [t for t in trials if t[0] == env and t[1] == trained]
+            group = [t for t in trials if t.env == env and t.trained == trained]
             if not group:
                 continue
             test = ""
-            if trained != "float32" and (p := welch_p(acting["float32"], acting[trained])) is not None:
-                difference, low, high = welch_difference(acting["float32"], acting[trained])
-                test = f"{difference:+.3f} [{low:+.3f}, {high:+.3f}], p {p:.2f}"
+            if trained != "float32" and (p := welch_p(in_float32["float32"], in_float32[trained])) is not None:
+                test = f"{difference_text(in_float32['float32'], in_float32[trained])}, p {p:.2f}"
             lines.append(
-                f"| {env} | {trained} | {len(group)} | {_mean([t[3] for t in group])} | "
-                + " | ".join(_mean([t[4][p] for t in group]) for p in PRECISIONS)
+                f"| {env} | {trained} | {len(group)} | {_mean([t.logged for t in group])} | "
+                + " | ".join(_mean([t.acting[p] for t in group]) for p in PRECISIONS)
                 + f" | {test} |"
             )
     header = ["task", "trained in", "runs", "greedy success logged", *(f"acting in {p}" for p in PRECISIONS)]

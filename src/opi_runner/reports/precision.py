@@ -33,7 +33,7 @@ import numpy as np
 
 from opi_runner.dqn.config import PRECISIONS
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.stats import welch_difference, welch_p
+from opi_runner.reports.stats import difference_text, welch_p
 from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
 from opi_runner.transfer.metrics import steps_to_success_rate
 
@@ -107,11 +107,7 @@ def _p_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> s
 
 def _difference_text(reference: Sequence[Trial], group: Sequence[Trial], field: str) -> str:
     """``field``'s mean in ``group`` minus float32's, with its 95% Welch interval."""
-    found = welch_difference([getattr(t, field) for t in reference], [getattr(t, field) for t in group])
-    if found is None:
-        return "n/a"
-    difference, low, high = found
-    return f"{difference:+.3f} [{low:+.3f}, {high:+.3f}]"
+    return difference_text([getattr(t, field) for t in reference], [getattr(t, field) for t in group])
 
 
 def rows(found: Sequence[Trial]) -> list[dict[str, str]]:

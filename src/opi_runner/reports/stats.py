@@ -39,3 +39,13 @@ def welch_difference(
         return difference, difference, difference
     low, high = ttest_ind(y, x, equal_var=False).confidence_interval(confidence)
     return difference, float(low), float(high)
+
+
+def difference_text(x: Sequence[float], y: Sequence[float]) -> str:
+    """:func:`welch_difference` as the reports print it, ``+0.012 [-0.030, +0.054]``; "n/a" under
+    two values a side."""
+    found = welch_difference(x, y)
+    if found is None:
+        return "n/a"
+    difference, low, high = found
+    return f"{difference:+.3f} [{low:+.3f}, {high:+.3f}]"
