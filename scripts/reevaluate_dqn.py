@@ -25,13 +25,11 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
-import yaml
-
 from opi_runner.dqn.config import PRECISIONS, check_precision
 from opi_runner.project import project_root, snapshot_dir, stage_cache
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.stats import difference_text, welch_p
-from opi_runner.reports.store import Run, finished_runs, latest_per
+from opi_runner.reports.store import Run, env_kwargs, finished_runs, latest_per
 
 GREEDY = "collect/greedy_success_rate"
 PRECISION = "collect.dqn.precision"
@@ -101,18 +99,13 @@ def main(argv: list[str] | None = None) -> int:
         if model is None:
             missing.append(f"{run.params['env.name']} seed {run.params['seed']} ({run.tags.get('opi.cache.collect')})")
             continue
-        kwargs = {
-            k.removeprefix("env.kwargs."): yaml.safe_load(v)
-            for k, v in run.params.items()
-            if k.startswith("env.kwargs.")
-        }
         seed = int(run.params["seed"])
         trial = Trial(
             env=run.params["env.name"],
             trained=run.params.get(PRECISION, "float32"),
             seed=seed,
             logged=run.metrics[GREEDY],
-            acting=reevaluate(model, run.params["env.id"], kwargs, args.episodes, seed),
+            acting=reevaluate(model, run.params["env.id"], env_kwargs(run), args.episodes, seed),
         )
         trials.append(trial)
         print(

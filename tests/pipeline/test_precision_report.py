@@ -6,11 +6,11 @@ import csv
 
 import numpy as np
 import pytest
-import yaml
 from fake_store import make_store
 
 from opi_runner.reports import precision
 from opi_runner.reports.stats import welch_difference, welch_p
+from opi_runner.reports.store import env_kwargs
 from opi_runner.reports.store import finished_runs as store_runs
 
 
@@ -119,9 +119,7 @@ def test_precision_smoke_multirun_then_report(runner, tmp_path, monkeypatch) -> 
     run = next(r for r in store_runs(runner.uri, "precision-smoke") if "collect/greedy_success_rate" in r.metrics)
     model = script.find_model(run, tmp_path / "elsewhere", [runner.tmp / "cache"])
     assert model == runner.tmp / "cache" / run.tags["opi.cache.collect"] / "dqn.zip"
-    env = {
-        k.removeprefix("env.kwargs."): yaml.safe_load(v) for k, v in run.params.items() if k.startswith("env.kwargs.")
-    }
+    env = env_kwargs(run)
     once = script.reevaluate(model, run.params["env.id"], env, 3, seed=0)
     assert set(once) == {"float32", "bfloat16"} and once == script.reevaluate(
         model, run.params["env.id"], env, 3, seed=0

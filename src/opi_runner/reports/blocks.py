@@ -24,7 +24,6 @@ at all (e.g. a fresh clone, which has no stage cache) nothing is written.
 
 from __future__ import annotations
 
-import ast
 import pickle
 import sys
 from collections import Counter
@@ -38,7 +37,7 @@ import numpy as np
 from opi_runner.project import project_root, snapshot_dir, stage_cache
 from opi_runner.quotient import QuotientPolicy, evaluate
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, env_kwargs, latest_per, parsed_archive, report_parser, report_runs
 
 #: The params that name one partition (a task, a cell, a seed): its latest run counts.
 RUN_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
@@ -100,21 +99,11 @@ def table_md(table: np.ndarray, names: Sequence[str], block_rewards: Sequence[fl
     return md_table(header, lines)
 
 
-def _param_value(text: str) -> Any:
-    """A logged param back as the Python value it was (``'28'`` -> 28, ``'None'`` -> None)."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
 def run_env(run: Run) -> gym.Env:
     """A fresh env as the run's params (``env.id``, ``env.kwargs.*``) make it."""
     import opi_runner.envs  # noqa: F401  (registers the envs)
 
-    prefix = "env.kwargs."
-    kwargs = {k[len(prefix) :]: _param_value(v) for k, v in run.params.items() if k.startswith(prefix)}
-    return gym.make(run.params["env.id"], **kwargs)
+    return gym.make(run.params["env.id"], **env_kwargs(run))
 
 
 def task_label_names(run: Run) -> tuple[str, ...] | None:

@@ -5,10 +5,12 @@ and the first contact with a sqlite store that jobs and reports share (:func:`op
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from opi_runner.project import project_root
 
@@ -54,6 +56,20 @@ class Run:
     run_id: str = ""
     tags: dict[str, str] = field(default_factory=dict)
     end_time: int = 0
+
+
+def env_kwargs(run: Run) -> dict[str, Any]:
+    """The env's keyword arguments as the run logged them (``env.kwargs.*``), back as the Python
+    values they were (``'28'`` -> 28, ``'None'`` -> None)."""
+    prefix = "env.kwargs."
+    return {k[len(prefix) :]: _param_value(v) for k, v in run.params.items() if k.startswith(prefix)}
+
+
+def _param_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
 
 
 def finished_runs(uri: str, experiment: str, history: Sequence[str] = (), missing_ok: bool = False) -> list[Run]:
