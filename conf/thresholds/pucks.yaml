@@ -6,6 +6,7 @@ tc: 0.9
 max_blocks: ${env.max_blocks}
 max_iterations: 20
 ta_counts: all
+certain_below: 0.5
 # split: "exact" is the paper's split (deterministic dynamics); "test" splits a block only where a
 # G-test at level alpha says its pairs' (reward, next block) distributions differ (stochastic dynamics).
 split: exact

@@ -56,6 +56,9 @@ class TransitionStore:
     :param is_start: ``(n,)`` bool: the state was the first of an episode.
     :param labels: optional ``(n,)`` int64 ground-truth label of the ``(state, action)``
         pair, ``-1`` where unknown.
+    :param next_layouts: optional ``(n, ...)`` int16 exact description of every next state, as
+        the env gives it in ``info["layout"]`` (the pucks world: one row per puck), so that ground
+        truth can be derived from a dataset after it was collected.
     :param env_id: Gymnasium id of the env the experience comes from, if known.
     :param env_kwargs: keyword arguments the env was made with (JSON-serialisable).
     :param metadata: free-form JSON-serialisable information (who collected it, how).
@@ -69,6 +72,7 @@ class TransitionStore:
     truncated: np.ndarray
     is_start: np.ndarray
     labels: np.ndarray | None = None
+    next_layouts: np.ndarray | None = None
     env_id: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     metadata: dict[str, Any] = field(default_factory=dict)
@@ -80,10 +84,14 @@ class TransitionStore:
         self.next_observations = _as_obs(self.next_observations)
         if self.labels is not None:
             self.labels = np.asarray(self.labels, dtype=np.int64).reshape(-1)
+        if self.next_layouts is not None:
+            self.next_layouts = np.asarray(self.next_layouts, dtype=np.int16)
         lengths = {name: len(getattr(self, name)) for name in _COLUMNS}
         lengths.update({name: obs_len(getattr(self, name)) for name in _OBS_COLUMNS})
         if self.labels is not None:
             lengths["labels"] = len(self.labels)
+        if self.next_layouts is not None:
+            lengths["next_layouts"] = len(self.next_layouts)
         if len(set(lengths.values())) > 1:
             raise ValueError(f"TransitionStore: columns differ in length: {lengths}")
         if _obs_layout(self.observations) != _obs_layout(self.next_observations):
@@ -143,6 +151,9 @@ class TransitionStore:
         labels = None
         if all(s.labels is not None for s in stores):
             labels = np.concatenate([s.labels for s in stores])
+        layouts = None
+        if all(s.next_layouts is not None for s in stores):
+            layouts = np.concatenate([s.next_layouts for s in stores])
         return cls(
             observations=obs_concat([s.observations for s in stores]),
             actions=np.concatenate([s.actions for s in stores]),
@@ -152,6 +163,7 @@ class TransitionStore:
             truncated=np.concatenate([s.truncated for s in stores]),
             is_start=np.concatenate([s.is_start for s in stores]),
             labels=labels,
+            next_layouts=layouts,
             env_id=stores[0].env_id,
             env_kwargs=dict(stores[0].env_kwargs),
             metadata=dict(stores[0].metadata),
@@ -177,6 +189,7 @@ class TransitionStore:
             truncated=self.truncated[index],
             is_start=self.is_start[index],
             labels=None if self.labels is None else self.labels[index],
+            next_layouts=None if self.next_layouts is None else self.next_layouts[index],
             env_id=self.env_id,
             env_kwargs=dict(self.env_kwargs),
             metadata=dict(self.metadata),
@@ -202,6 +215,8 @@ class TransitionStore:
                 arrays[name] = value
         if self.labels is not None:
             arrays["labels"] = self.labels
+        if self.next_layouts is not None:
+            arrays["next_layouts"] = self.next_layouts
         meta = {
             "env_id": self.env_id,
             "env_kwargs": self.env_kwargs,
@@ -270,6 +285,7 @@ class TransitionStore:
             return cls(
                 **columns,
                 labels=arrays.get("labels"),
+                next_layouts=arrays.get("next_layouts"),
                 env_id=env_id,
                 env_kwargs=meta.get("env_kwargs") or {},
                 metadata=meta.get("metadata") or {},
@@ -322,7 +338,7 @@ def collect_random(
     num_actions, start = int(env.action_space.n), int(env.action_space.start)
 
     observations, next_observations, actions, rewards = [], [], [], []
-    terminated, truncated, is_start, labels = [], [], [], []
+    terminated, truncated, is_start, labels, layouts = [], [], [], [], []
     any_label = False
     obs, _ = env.reset(seed=seed)
     first = True
@@ -343,6 +359,7 @@ def collect_random(
             truncated.append(bool(trunc))
             is_start.append(first)
             labels.append(-1 if label is None else int(label))
+            layouts.append(info.get("layout"))
             first = False
             if term or trunc:
                 obs, _ = env.reset()
@@ -361,6 +378,7 @@ def collect_random(
         truncated=np.asarray(truncated),
         is_start=np.asarray(is_start),
         labels=np.asarray(labels) if any_label else None,
+        next_layouts=np.stack(layouts) if all(layout is not None for layout in layouts) else None,
         env_id=None if spec is None else spec.id,
         env_kwargs={} if spec is None else _json_safe(dict(spec.kwargs)),
         metadata={"collector": "random" if policy is None else "policy", "seed": seed, "steps": steps},

@@ -45,7 +45,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from scipy.special import chdtrc
@@ -56,9 +56,18 @@ from opi_runner.experience import TransitionStore
 from opi_runner.progress import progress_bar
 from opi_runner.spaces_util import Observations, obs_len, obs_rows, obs_take
 
-TaCounts = Literal["all", "confident"]
+TaCounts = Literal["all", "confident", "certain"]
+TA_COUNTS = ("all", "confident", "certain")
 SplitRule = Literal["exact", "test"]
-__all__ = ["OPIConfig", "OPIResult", "online_partition_iteration", "project_states", "unique_rows"]
+__all__ = [
+    "IterationView",
+    "OPIConfig",
+    "OPIResult",
+    "Projection",
+    "online_partition_iteration",
+    "project_states",
+    "unique_rows",
+]
 
 
 @dataclass(frozen=True)
@@ -75,7 +84,14 @@ class OPIConfig:
         on the last partition, so up to ``max_iterations + 1`` classifiers are trained.
     :param ta_counts: ``"all"`` counts every transition towards ``ta`` (the paper's
         wording); ``"confident"`` counts only transitions whose next-state confidence (the
-        minimum over actions of the max class probability) is >= ``tc`` (the reference).
+        minimum over actions of the max class probability) is >= ``tc`` (the reference);
+        ``"certain"`` counts only transitions whose next state's key is certain: every block
+        is clearly present (its most probable action has probability >= ``tc``) or clearly
+        absent (below ``certain_below``). A block whose best action falls between the two,
+        as small action regions of the pucks world often do, makes a key that may lack it,
+        and a group of such keys would otherwise pass T_a as a phantom split.
+    :param certain_below: with ``ta_counts="certain"``: the probability under which a block's
+        best action marks it absent, in [0, 1] (with ``tc <= certain_below`` every key is certain).
     :param projection_batch_size: states per ``predict_all_actions`` call.
     :param split: ``"exact"``: the paper's split by next state block (deterministic MDPs);
         ``"test"``: split a block only where a G-test says its members' (reward, next state
@@ -89,6 +105,7 @@ class OPIConfig:
     max_iterations: int = 50
     # One of TaCounts (typed str: OmegaConf, which checks the config against it, has no Literal).
     ta_counts: str = "all"
+    certain_below: float = 0.5
     projection_batch_size: int = 256
     # One of SplitRule (typed str, as ta_counts).
     split: str = "exact"
@@ -103,8 +120,10 @@ class OPIConfig:
             raise ValueError(f"max_blocks must be >= 2, got {self.max_blocks}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
-        if self.ta_counts not in ("all", "confident"):
-            raise ValueError(f"ta_counts must be 'all' or 'confident', got {self.ta_counts!r}")
+        if self.ta_counts not in TA_COUNTS:
+            raise ValueError(f"ta_counts must be 'all', 'confident' or 'certain', got {self.ta_counts!r}")
+        if not 0.0 <= float(self.certain_below) <= 1.0:
+            raise ValueError(f"certain_below must be in [0, 1], got {self.certain_below}")
         if self.projection_batch_size < 1:
             raise ValueError(f"projection_batch_size must be >= 1, got {self.projection_batch_size}")
         if self.split not in ("exact", "test"):
@@ -133,7 +152,8 @@ class OPIResult:
         was trained on), num_state_blocks (distinct next-state keys it projects),
         the classifier's metrics, splits (blocks added by that round), seconds.
     :ivar converged: True when the partition stopped changing (not stopped by a cap).
-    :ivar stop_reason: ``"converged"``, ``"max_blocks"`` or ``"max_iterations"``.
+    :ivar stop_reason: ``"converged"``, ``"max_blocks"``, ``"max_iterations"``, or ``"fixed"``
+        (``fixed_labels`` given: nothing was split).
     :ivar split: the split rule that found the partition (``OPIConfig.split``).
     """
 
@@ -157,6 +177,21 @@ class OPIResult:
         return int(len(self.keys))
 
 
+class Projection(NamedTuple):
+    """Keys of a batch of states (State Projection, Algorithm 3).
+
+    :ivar membership: ``(n, num_blocks)`` bool, ``True`` where ``g`` predicts that block for
+        some action of the state with confidence >= ``tc`` (all predictions when none passes).
+    :ivar confidence: ``(n,)`` float32 min over actions of the confidence.
+    :ivar certain: ``(n,)`` bool, every block's best action (its highest probability among the
+        actions that predict it) is >= ``tc`` or below ``certain_below``: no block is in doubt.
+    """
+
+    membership: np.ndarray
+    confidence: np.ndarray
+    certain: np.ndarray
+
+
 def project_states(
     classifier: StateActionClassifier,
     states: Observations,
@@ -164,19 +199,21 @@ def project_states(
     tc: float = 0.0,
     batch_size: int = 256,
     index: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    certain_below: float = 0.5,
+) -> Projection:
     """State Projection (Algorithm 3): the key of every state.
 
     :param index: project only ``states[index]`` (saves copying large image batches).
-    :return: ``(membership, confidence)``: ``(n, num_blocks)`` bool, ``True`` where ``g``
-        predicts that block for some action of the state with confidence >= ``tc`` (all
-        predictions when none passes), and ``(n,)`` float32 min over actions of the
-        confidence.
+    :param certain_below: a block whose best action has a lower probability is clearly absent
+        (:attr:`Projection.certain`). A block's probability can reach 0.5 only where it is the
+        most probable block, so the best confidence among the actions that predict it equals its
+        highest probability over all actions wherever that matters (>= 0.5).
     """
     index = np.arange(obs_len(states)) if index is None else np.asarray(index, dtype=np.int64)
     n = len(index)
     membership = np.zeros((n, num_blocks), dtype=bool)
     confidence = np.ones(n, dtype=np.float32)
+    certain = np.ones(n, dtype=bool)
     for begin in range(0, n, batch_size):
         end = min(begin + batch_size, n)
         blocks, conf = classifier.predict_all_actions(obs_take(states, index[begin:end]))
@@ -185,7 +222,10 @@ def project_states(
         rows = np.broadcast_to(np.arange(begin, end)[:, None], blocks.shape)
         membership[rows[keep], blocks[keep]] = True
         confidence[begin:end] = conf.min(axis=1)
-    return membership, confidence
+        for block in np.unique(blocks):  # one pass per predicted block (K is small)
+            best = np.where(blocks == block, conf, 0.0).max(axis=1)
+            certain[begin:end] &= (best >= tc) | (best < certain_below)
+    return Projection(membership, confidence, certain)
 
 
 def _key_rows(membership: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -419,12 +459,44 @@ def _iteration_seed(seed: int, iteration: int) -> int:
     return int(np.random.SeedSequence([seed, iteration]).generate_state(1)[0])
 
 
+@dataclass(frozen=True)
+class IterationView:
+    """What one OPI iteration computed, for a ``diagnose`` callback of
+    :func:`online_partition_iteration` (read-only; arrays are not copied).
+
+    :ivar iteration: the iteration (0 = the classifier fitted on the reward split).
+    :ivar labels: ``(n,)`` block of every transition: the partition the classifier was fitted on.
+    :ivar num_blocks: number of blocks of that partition.
+    :ivar next_membership: ``(n, num_blocks)`` bool key of every transition's next state (rows
+        of terminated transitions are all False: the goal key).
+    :ivar goal: ``(n,)`` bool, the next state is the goal (terminated).
+    :ivar certain: ``(n,)`` bool, the next state's key is certain (:class:`Projection`; True
+        for the goal).
+    :ivar counted: ``(n,)`` bool, the transition counts toward T_a (``OPIConfig.ta_counts``).
+    :ivar classifier: the classifier of this iteration.
+    """
+
+    iteration: int
+    labels: np.ndarray
+    num_blocks: int
+    next_membership: np.ndarray
+    goal: np.ndarray
+    certain: np.ndarray
+    counted: np.ndarray
+    classifier: StateActionClassifier
+
+
+Diagnose = Callable[[IterationView], dict[str, float]]
+
+
 def online_partition_iteration(
     store: TransitionStore,
     make_classifier: Callable[[], StateActionClassifier],
     config: OPIConfig,
     seed: int,
     progress: bool = False,
+    diagnose: Diagnose | None = None,
+    fixed_labels: np.ndarray | None = None,
 ) -> OPIResult:
     """Partition the state-action pairs of ``store`` (Algorithm 2).
 
@@ -433,9 +505,14 @@ def online_partition_iteration(
     :param config: thresholds and caps.
     :param seed: seeds every classifier fit (same seed, same partition).
     :param progress: show a tqdm bar over iterations (only on a terminal: opi_runner.progress).
+    :param diagnose: called after every iteration's State Projection; the metrics it returns
+        join that iteration's ``trace`` entry (the pipeline scores keys against ground truth).
+    :param fixed_labels: ``(n,)`` block of every transition: no split, one classifier fitted on
+        this partition and its keys (the quotient of a known partition, for example the
+        minimal homomorphism's: what planning can reach with this data and classifier).
     :raises ValueError: an empty dataset; a dataset with no rewarded transition (a single
         reward value and no terminated transition); more distinct rewards than
-        ``config.max_blocks``.
+        ``config.max_blocks``; ``fixed_labels`` of another length or with negative ids.
     """
     n = len(store)
     if n == 0:
@@ -448,7 +525,7 @@ def online_partition_iteration(
             f"online_partition_iteration: no rewarded transition (every one of the {n} rewards is "
             f"{reward_values[0]:g} and none terminates); collect more experience"
         )
-    if config.split == "exact" and len(reward_values) > config.max_blocks:
+    if config.split == "exact" and len(reward_values) > config.max_blocks and fixed_labels is None:
         raise ValueError(
             f"online_partition_iteration: the dataset has {len(reward_values)} distinct rewards, "
             f"more than max_blocks={config.max_blocks}"
@@ -464,6 +541,12 @@ def online_partition_iteration(
         fit_observations, fit_actions = obs_take(store.observations, fit_rows), store.actions[fit_rows]
     else:
         fit_rows, fit_observations, fit_actions = slice(None), store.observations, store.actions
+    final, stop_reason = False, "converged"
+    if fixed_labels is not None:
+        labels = np.asarray(fixed_labels, dtype=np.int64).reshape(-1)
+        if len(labels) != n or labels.min() < 0:
+            raise ValueError(f"online_partition_iteration: fixed_labels must be {n} block ids >= 0")
+        final, stop_reason = True, "fixed"
     num_blocks = int(labels.max()) + 1
     live = np.flatnonzero(~goal)
     # State Projection scores each distinct live next state once (``rep``), and keys are built
@@ -471,8 +554,6 @@ def online_partition_iteration(
     rep, rep_of = _distinct_states(store.next_observations, live)
 
     trace: list[dict[str, Any]] = []
-    stop_reason = "converged"
-    final = False
     bar = progress_bar(total=config.max_iterations, enabled=progress, desc="OPI")
     iteration = 0
     while True:
@@ -481,8 +562,14 @@ def online_partition_iteration(
         metrics = classifier.fit(
             fit_observations, fit_actions, labels[fit_rows], num_blocks, seed=_iteration_seed(seed, iteration)
         )
-        membership, rep_conf = project_states(
-            classifier, store.next_observations, num_blocks, config.tc, config.projection_batch_size, rep
+        membership, rep_conf, rep_certain = project_states(
+            classifier,
+            store.next_observations,
+            num_blocks,
+            config.tc,
+            config.projection_batch_size,
+            rep,
+            config.certain_below,
         )
         next_conf = np.ones(n, dtype=np.float32)
         next_conf[live] = rep_conf[rep_of]
@@ -491,11 +578,25 @@ def online_partition_iteration(
         next_keys = _transition_keys(next_row_keys, goal, live, rep_of)
         entry = {"iteration": iteration, "num_blocks": num_blocks, "num_state_blocks": len(key_table)}
         entry.update({key: float(value) for key, value in metrics.items()})
+        next_certain = np.ones(n, dtype=bool)
+        next_certain[live] = rep_certain[rep_of]
+        if config.ta_counts == "confident":
+            counted = next_conf >= config.tc
+        elif config.ta_counts == "certain":
+            counted = next_certain
+        else:
+            counted = np.ones(n, dtype=bool)
+        if diagnose is not None:
+            next_membership = np.zeros((n, num_blocks), dtype=bool)
+            next_membership[live] = membership[rep_of]
+            view = IterationView(
+                iteration, labels, num_blocks, next_membership, goal, next_certain, counted, classifier
+            )
+            entry.update({key: float(value) for key, value in diagnose(view).items()})
         if final:
             entry.update(splits=0, seconds=time.perf_counter() - started)
             trace.append(entry)
             break
-        counted = np.ones(n, dtype=bool) if config.ta_counts == "all" else next_conf >= config.tc
         if config.split == "test":
             outcomes = reward_ids * len(key_table) + next_keys
             new_labels, new_num = _test_split_round(
@@ -522,16 +623,16 @@ def online_partition_iteration(
 
     # Keys of the episodes' first states too (an abstract state may only ever be a start).
     starts = np.flatnonzero(store.is_start)
-    start_membership, _ = project_states(
+    start_membership = project_states(
         classifier, store.observations, num_blocks, config.tc, config.projection_batch_size, starts
-    )
+    ).membership
     rows = np.concatenate([next_rows, _key_rows(start_membership, np.zeros(len(starts), dtype=bool))])
     key_table, key_ids = unique_rows(rows)
     start_keys = np.full(n, -1, dtype=np.int64)
     start_keys[starts] = key_ids[len(next_rows) :]
     next_keys = _transition_keys(key_ids[: len(next_rows)], goal, live, rep_of)
     goal_rows = np.flatnonzero(key_table[:, -1])
-    if config.split == "test":  # the estimated expected reward of each block
+    if config.split == "test" or fixed_labels is not None:  # the estimated expected reward of each block
         block_rewards = np.bincount(labels, weights=store.rewards.astype(np.float64), minlength=num_blocks)
         block_rewards /= np.maximum(np.bincount(labels, minlength=num_blocks), 1)
     else:
@@ -548,7 +649,7 @@ def online_partition_iteration(
         start_keys=start_keys,
         next_confidence=next_conf,
         trace=trace,
-        converged=stop_reason == "converged",
+        converged=stop_reason in ("converged", "fixed"),
         stop_reason=stop_reason,
         split=config.split,
     )

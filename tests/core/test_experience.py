@@ -291,3 +291,16 @@ def test_collect_random_policy_hook():
     np.testing.assert_array_equal(store.actions, 1)
     np.testing.assert_array_equal(np.asarray(seen), store.observations)
     assert store.metadata["collector"] == "policy"
+
+
+def test_next_layouts_round_trip_take_and_concatenate(tmp_path):
+    from opi_runner.envs.pucks_world import PucksWorldEnv
+
+    store = collect_random(PucksWorldEnv(task="stack", num_pucks=3, num_cells=2), 60, seed=0)
+    assert store.next_layouts is not None and store.next_layouts.shape == (60, 3, 5)
+    loaded = TransitionStore.load(store.save(tmp_path / "p.npz"))
+    np.testing.assert_array_equal(loaded.next_layouts, store.next_layouts)
+    np.testing.assert_array_equal(store.take(slice(5, 9)).next_layouts, store.next_layouts[5:9])
+    both = TransitionStore.concatenate([store, store.last(10)])
+    np.testing.assert_array_equal(both.next_layouts[-10:], store.next_layouts[-10:])
+    assert collect_random(_frozen_lake(), 20, seed=0).next_layouts is None  # envs without layouts

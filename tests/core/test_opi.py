@@ -106,7 +106,8 @@ class Dimmed(StateActionClassifier):
         ({"ta": 1.5}, "ta must be an integer >= 0"),
         ({"max_blocks": 1}, "max_blocks must be >= 2, got 1"),
         ({"max_iterations": 0}, "max_iterations must be >= 1, got 0"),
-        ({"ta_counts": "some"}, "ta_counts must be 'all' or 'confident'"),
+        ({"ta_counts": "some"}, "ta_counts must be 'all', 'confident' or 'certain'"),
+        ({"certain_below": 1.5}, "certain_below must be in"),
         ({"projection_batch_size": 0}, "projection_batch_size must be >= 1"),
     ],
 )
@@ -283,7 +284,9 @@ def _assert_consistent(result, store, config):
     """The final classifier fits the final partition and the keys are its projection."""
     np.testing.assert_array_equal(result.classifier.predict(store.observations, store.actions), result.block_labels)
     live = ~store.terminated
-    membership, _ = project_states(result.classifier, store.next_observations[live], result.num_blocks, config.tc)
+    membership = project_states(
+        result.classifier, store.next_observations[live], result.num_blocks, config.tc
+    ).membership
     np.testing.assert_array_equal(result.keys[result.next_keys[live]], membership)
 
 
@@ -429,3 +432,87 @@ def test_g_test_matches_scipy_chi2_contingency():
 def test_split_settings_are_checked(kwargs, message):
     with pytest.raises(ValueError, match=message):
         OPIConfig(**kwargs)
+
+
+# ------------------------------------------------------------------ certain keys (ta_counts="certain")
+class Fixed(StateActionClassifier):
+    """Predicts the given ``(blocks, confidence)`` rows for states 0, 1, 2, ... (hand-built outputs)."""
+
+    def __init__(self, blocks: list[list[int]], confidence: list[list[float]]):
+        self.blocks, self.confidence = np.array(blocks), np.array(confidence, dtype=np.float32)
+
+    @property
+    def num_actions(self) -> int:
+        return self.blocks.shape[1]
+
+    def fit(self, states, actions, labels, num_blocks, *, seed):
+        return {"accuracy": 1.0}
+
+    def predict_proba(self, states, actions):
+        raise NotImplementedError
+
+    def predict_all_actions(self, states):
+        rows = np.asarray(states, dtype=np.int64)
+        return self.blocks[rows], self.confidence[rows]
+
+
+def test_projection_certain_keys_on_hand_built_outputs():
+    clf = Fixed(
+        blocks=[[0, 1, 1], [0, 1, 2], [0, 2, 2], [0, 0, 0]],
+        confidence=[[0.95, 0.95, 0.7], [0.95, 0.7, 0.4], [0.95, 0.4, 0.3], [0.6, 0.55, 0.5]],
+    )
+    projection = project_states(clf, np.arange(4), num_blocks=3, tc=0.9, certain_below=0.5)
+    # 0: both blocks have an action >= T_c. 1: block 1's best is 0.7, in doubt. 2: block 2's best
+    # is 0.4, clearly absent. 3: block 0's best is 0.6, in doubt (its key falls back to all).
+    np.testing.assert_array_equal(projection.certain, [True, False, True, False])
+    np.testing.assert_array_equal(
+        projection.membership, [[True, True, False], [True, False, False], [True, False, False], [True, False, False]]
+    )
+    np.testing.assert_allclose(projection.confidence, [0.7, 0.4, 0.3, 0.5])
+    # A lower bound of 0.3 makes block 2 of state 2 in doubt; one of 0.75 makes block 1 of state 1 absent.
+    np.testing.assert_array_equal(project_states(clf, np.arange(4), 3, 0.9, certain_below=0.3).certain[2], False)
+    np.testing.assert_array_equal(project_states(clf, np.arange(4), 3, 0.9, certain_below=0.75).certain[:2], True)
+
+
+def test_ta_counts_certain_counts_keys_whose_weak_blocks_are_clearly_absent():
+    store = chain_store()
+    # STAY's block predicted at 0.3: clearly absent, so every live key is certain (and lacks it).
+    absent = lambda: Dimmed(tree(), dim=[STAY], conf=0.3)  # noqa: E731
+    certain = online_partition_iteration(store, absent, OPIConfig(tc=0.9, ta_counts="certain"), seed=0)
+    confident = online_partition_iteration(store, absent, OPIConfig(tc=0.9, ta_counts="confident"), seed=0)
+    assert certain.num_blocks > 2  # counted: splits pass T_a
+    assert confident.num_blocks == 2  # the min-confidence rule counts none of them
+    # STAY's block at 0.7: in doubt in every live key, so nothing counts and nothing splits.
+    doubt = lambda: Dimmed(tree(), dim=[STAY], conf=0.7)  # noqa: E731
+    assert online_partition_iteration(store, doubt, OPIConfig(tc=0.9, ta_counts="certain"), seed=0).num_blocks == 2
+    # With every prediction confident, "certain" finds the paper's partition.
+    plain = online_partition_iteration(store, tree, OPIConfig(ta_counts="certain"), seed=0)
+    assert groups(pair_blocks(store, plain.block_labels)) == CHAIN_PARTITION
+
+
+def test_diagnose_sees_every_iteration_and_joins_the_trace():
+    store = chain_store()
+    seen = []
+
+    def diagnose(view):
+        seen.append(view)
+        assert view.next_membership.shape == (len(store), view.num_blocks)
+        assert not view.next_membership[view.goal].any() and view.next_membership[~view.goal].any(axis=1).all()
+        return {"live_keys": float((~view.goal).sum()), "blocks_seen": float(len(np.unique(view.labels)))}
+
+    result = online_partition_iteration(store, tree, OPIConfig(), seed=0, diagnose=diagnose)
+    assert [v.iteration for v in seen] == [e["iteration"] for e in result.trace]
+    assert [e["blocks_seen"] for e in result.trace] == [v.num_blocks for v in seen]
+    assert all(e["live_keys"] == float((~store.terminated).sum()) for e in result.trace)
+
+
+def test_fixed_labels_fit_one_classifier_and_split_nothing():
+    store = chain_store()
+    truth = online_partition_iteration(store, tree, OPIConfig(), seed=0)
+    fixed = online_partition_iteration(store, tree, OPIConfig(), seed=0, fixed_labels=truth.block_labels)
+    np.testing.assert_array_equal(fixed.block_labels, truth.block_labels)
+    assert len(fixed.trace) == 1 and fixed.stop_reason == "fixed" and fixed.converged
+    np.testing.assert_array_equal(fixed.keys[fixed.next_keys], truth.keys[truth.next_keys])
+    np.testing.assert_allclose(fixed.block_rewards, truth.block_rewards)
+    with pytest.raises(ValueError, match="fixed_labels must be"):
+        online_partition_iteration(store, tree, OPIConfig(), seed=0, fixed_labels=truth.block_labels[:-1])

@@ -641,3 +641,16 @@ def test_render_shows_hand_and_heights():
     side = empty.shape[0]
     assert not np.array_equal(empty[:, side:], holding[:, side:])
     assert make().render() is None
+
+
+def test_every_step_reports_the_new_layout():
+    env = make(num_pucks=3, task="stack")
+    _, info = env.reset(seed=3)
+    np.testing.assert_array_equal(info["layout"], env.layout_rows())
+    assert info["layout"].shape == (3, 5) and info["layout"].dtype == np.int16
+    env.set_layout([[(50, 50, 10), (50, 56, 10)], [(90, 90, 9)]])
+    rows = env.layout_rows()
+    # (stack, level, y, x, radius) per puck, stacks and levels as get_layout orders them.
+    assert sorted(map(tuple, rows.tolist())) == [(0, 0, 50, 50, 10), (0, 1, 50, 56, 10), (1, 0, 90, 90, 9)]
+    _, _, _, _, info = env.step(90 * env.size + 90)  # pick the ground puck
+    assert sorted(map(tuple, info["layout"].tolist())) == [(-1, -1, -1, -1, 9), (0, 0, 50, 50, 10), (0, 1, 50, 56, 10)]

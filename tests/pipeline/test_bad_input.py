@@ -45,7 +45,10 @@ CASES = [
     (["thresholds.ta=-1"], "thresholds.ta=-1 is not allowed; it must be an integer >= 0"),
     (["thresholds.max_blocks=1"], "thresholds.max_blocks=1"),
     (["thresholds.max_iterations=0"], "thresholds.max_iterations=0"),
-    (["thresholds.ta_counts=some"], "thresholds.ta_counts='some' is not allowed; it must be 'all' or 'confident'"),
+    (
+        ["thresholds.ta_counts=some"],
+        "thresholds.ta_counts='some' is not allowed; it must be 'all', 'confident' or 'certain'",
+    ),
     (["thresholds.projection_batch_size=0"], "thresholds.projection_batch_size=0"),
     (["env.goal_height=5"], "env.goal_height=5 is not allowed; it must be in [0, 2]"),
     (["env.goal_position=4"], "env.goal_position=4 is not allowed; it must be in [0, 3]"),

@@ -222,6 +222,7 @@ class _Recorder(TrainingSeriesRecorder):
             labels=np.full(cap, -1, np.int64),
         )
         self.any_label = False
+        self.layouts: np.ndarray | None = None  # (cap, ...) info["layout"] of every next state, if the env gives one
 
     def _on_step(self) -> bool:
         assert self.ring is not None
@@ -243,6 +244,11 @@ class _Recorder(TrainingSeriesRecorder):
             self.ring["done"][slot] = bool(dones[i])
             self.ring["is_start"][slot] = self.is_start[i]
             self.ring["labels"][slot] = -1 if label is None else int(label)
+            layout = info.get("layout")
+            if layout is not None:
+                if self.layouts is None:
+                    self.layouts = np.zeros((self.capacity, *np.shape(layout)), np.int16)
+                self.layouts[slot] = layout
             if dones[i]:
                 final = info["terminal_observation"]
                 self.terminal[self.count] = {key: np.array(final[key], copy=True) for key in self.current}
@@ -287,6 +293,7 @@ class _Recorder(TrainingSeriesRecorder):
             truncated=self.ring["truncated"][slots],
             is_start=self.ring["is_start"][slots],
             labels=self.ring["labels"][slots] if self.any_label else None,
+            next_layouts=None if self.layouts is None else self.layouts[slots],
         )
 
 

@@ -9,15 +9,16 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 MAX_EPISODE_STEPS = 20
+PUCKS_ENTRY_POINT = "opi_runner.envs.pucks_world:PucksWorldEnv"
 
 # id -> (entry point, default kwargs). The continuous pucks tasks follow SPEC 1.1 / Table 1.
 ENV_SPECS: dict[str, tuple[str, dict]] = {
-    "opi/PucksWorld-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {}),
-    "opi/PucksStack2-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {"task": "stack", "num_pucks": 2}),
-    "opi/PucksStack3-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {"task": "stack", "num_pucks": 3}),
-    "opi/PucksTwoStacks-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {"task": "two_stacks", "num_pucks": 4}),
-    "opi/PucksComponent3-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {"task": "component", "num_pucks": 3}),
-    "opi/PucksStairs3-v0": ("opi_runner.envs.pucks_world:PucksWorldEnv", {"task": "stairs", "num_pucks": 3}),
+    "opi/PucksWorld-v0": (PUCKS_ENTRY_POINT, {}),
+    "opi/PucksStack2-v0": (PUCKS_ENTRY_POINT, {"task": "stack", "num_pucks": 2}),
+    "opi/PucksStack3-v0": (PUCKS_ENTRY_POINT, {"task": "stack", "num_pucks": 3}),
+    "opi/PucksTwoStacks-v0": (PUCKS_ENTRY_POINT, {"task": "two_stacks", "num_pucks": 4}),
+    "opi/PucksComponent3-v0": (PUCKS_ENTRY_POINT, {"task": "component", "num_pucks": 3}),
+    "opi/PucksStairs3-v0": (PUCKS_ENTRY_POINT, {"task": "stairs", "num_pucks": 3}),
     "opi/GridPucks-v0": ("opi_runner.envs.grid_pucks:GridPucksEnv", {}),
     "opi/BlocksWorld-v0": ("opi_runner.envs.blocks_world:BlocksWorldEnv", {}),
 }

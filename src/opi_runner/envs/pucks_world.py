@@ -309,13 +309,18 @@ class PucksWorldEnv(gym.Env):
             else:  # e.g. a link slack so large that every start is a component
                 raise RuntimeError(f"every sampled start satisfies the {self.task!r} goal; check link_slack")
         self._steps = 0
-        return self._observation(), {"action_label": UNKNOWN_LABEL, "action_succeeded": False}
+        return self._observation(), {
+            "action_label": UNKNOWN_LABEL,
+            "action_succeeded": False,
+            "layout": self.layout_rows(),
+        }
 
     def step(self, action: int):
         """Pick (empty hand) or place (full hand) at pixel ``divmod(action, size)``.
 
         ``info["action_label"]`` is the ground-truth label of the (state, action) pair just taken
-        (-1 for tasks without ground truth), ``info["action_succeeded"]`` whether it changed the state.
+        (-1 for tasks without ground truth), ``info["action_succeeded"]`` whether it changed the
+        state, ``info["layout"]`` the new configuration (:meth:`layout_rows`).
         """
         a = int(action)
         size = self.size
@@ -371,7 +376,7 @@ class PucksWorldEnv(gym.Env):
             GOAL_REWARD if terminated else 0.0,
             terminated,
             truncated,
-            {"action_label": label, "action_succeeded": succeeded},
+            {"action_label": label, "action_succeeded": succeeded, "layout": self.layout_rows()},
         )
 
     def render(self) -> np.ndarray | None:
@@ -392,6 +397,20 @@ class PucksWorldEnv(gym.Env):
         """
         self._load_layout(PucksLayout(tuple(tuple(tuple(int(v) for v in p) for p in s) for s in stacks), held))
         return self._observation()
+
+    def layout_rows(self) -> np.ndarray:
+        """``(num_pucks, 5)`` int16 exact configuration, one row ``(stack, level, y, x, radius)``
+        per puck (stack index and level bottom first, in the order of ``get_layout``); the held
+        puck's row is ``(-1, -1, -1, -1, radius)``. Every step's ``info["layout"]``, so that a
+        dataset can be labelled after collection (:mod:`opi_runner.envs.pucks_abstraction`)."""
+        self._require_state()
+        rows = np.full((len(self._pr), 5), -1, np.int16)
+        for s_idx, stack in enumerate(self._stacks):
+            for level, i in enumerate(stack):
+                rows[i] = (s_idx, level, self._py[i], self._px[i], self._pr[i])
+        if self._held >= 0:
+            rows[self._held, 4] = self._pr[self._held]
+        return rows
 
     def get_layout(self) -> PucksLayout:
         """The current configuration (stacks in internal order, pucks bottom first)."""

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from opi_runner.envs import ENV_SPECS, PUCKS_ENTRY_POINT
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import ConfigError, RunConfig
 from opi_runner.pipeline.stages.common import (
@@ -34,6 +35,10 @@ def collect_key(cfg: RunConfig) -> str:
         spec["collect"].pop("dqn")
     if cfg.collect.name != "mixed":
         spec["collect"].pop("succeed_prob")
+    if ENV_SPECS.get(cfg.env.id, ("",))[0] == PUCKS_ENTRY_POINT:
+        # Pucks datasets carry every next state's layout (ground truth after collection): a
+        # dataset collected before they did is not the same output.
+        spec["dataset"] = {"next_layouts": True}
     return stage_key("collect", spec)
 
 
