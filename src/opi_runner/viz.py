@@ -27,6 +27,7 @@ __all__ = [
     "QuotientTable",
     "block_colours",
     "plot_learning_curve",
+    "plot_opi_diagnosis",
     "plot_pucks_partition",
     "plot_quotient_graph",
     "plot_quotient_table",
@@ -493,4 +494,55 @@ def plot_learning_curve(
     ax.set_title(title or "reward per episode")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
+    return _save(figure, path)
+
+
+# The per-iteration diagnosis of opi_runner.diagnosis: rates on the left axis, blocks on the right.
+_DIAGNOSIS_SERIES = (
+    ("diag_key_accuracy", "key accuracy", "tab:green"),
+    ("diag_missing_rate", "keys missing a block", "tab:red"),
+    ("diag_phantom_rate", "keys with a phantom block", "tab:purple"),
+    ("diag_uncertain_share", "uncertain keys", "tab:orange"),
+    ("diag_ari", "ARI vs minimal", "tab:blue"),
+)
+
+
+def plot_opi_diagnosis(
+    trace: Sequence[Mapping[str, float]], path: str | Path | None = None, title: str | None = None
+) -> Figure:
+    """Where an OPI run went wrong: per iteration, the share of next states whose key is right,
+    misses a block or holds a phantom one, the uncertain share and the ARI against the minimal
+    partition (:func:`opi_runner.diagnosis.key_diagnosis`), with the number of blocks and of
+    abstract states the iteration's keys made (right axis).
+
+    :param trace: ``OPIResult.trace``; entries without the diagnosis metrics are skipped.
+    """
+    rows = [row for row in trace if "diag_ari" in row]
+    figure = Figure(figsize=(7.5, 4.2), dpi=100, layout="constrained")
+    ax = figure.subplots()
+    iterations = [int(row["iteration"]) for row in rows]
+    for key, label, colour in _DIAGNOSIS_SERIES:
+        values = [row.get(key, np.nan) for row in rows]
+        ax.plot(iterations, values, "o-", color=colour, label=label, linewidth=1.5, markersize=4)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("OPI iteration")
+    ax.set_ylabel("share of live next states (ARI: index)")
+    ax.grid(alpha=0.3)
+    right = ax.twinx()
+    right.plot(iterations, [row["num_blocks"] for row in rows], "s--", color="gray", label="blocks", markersize=3)
+    right.plot(
+        iterations,
+        [row["num_state_blocks"] for row in rows],
+        "^:",
+        color="black",
+        label="abstract states",
+        markersize=3,
+    )
+    right.set_ylabel("count")
+    right.set_yscale("log")
+    handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="center right", fontsize=7)
+    ax.set_title(title or "OPI per iteration, against the minimal homomorphism")
+    if iterations:
+        ax.set_xticks(iterations)
     return _save(figure, path)

@@ -50,6 +50,12 @@ CASES = [
         "thresholds.ta_counts='some' is not allowed; it must be 'all', 'confident' or 'certain'",
     ),
     (["thresholds.projection_batch_size=0"], "thresholds.projection_batch_size=0"),
+    (["thresholds.certain_below=2"], "thresholds.certain_below=2"),
+    (["partition_from=truth"], "partition_from='truth' is not allowed; it must be one of opi, minimal"),
+    (
+        ["env=pucks_component3", "env.kwargs.num_pucks=4", "partition_from=minimal"],
+        "partition_from=minimal fits the classifier on the minimal homomorphism, which env=pucks_component3 lacks",
+    ),
     (["env.goal_height=5"], "env.goal_height=5 is not allowed; it must be in [0, 2]"),
     (["env.goal_position=4"], "env.goal_position=4 is not allowed; it must be in [0, 3]"),
     (["env.max_blocks=1"], "env.max_blocks=1"),

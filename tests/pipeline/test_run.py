@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from opi_runner.reports.store import open_client
+
 
 def finished(runs):
     return [r for r in runs if r.info.status == "FINISHED"]
@@ -71,4 +73,23 @@ def test_pucks_dqn_drn_end_to_end(runner) -> None:
     m = run.data.metrics
     assert m["collect/dataset_size"] == 200
     assert "partition/num_blocks" in m and "plan/mean_episode_reward" in m
-    assert "partition/ari" in m  # scored against the ground-truth labels
+    # Scored against the task's minimal homomorphism (3 blocks), and apart against action types.
+    assert m["partition/minimal_blocks"] == 3 and "partition/ari" in m and "partition/ari_action_types" in m
+    # Every OPI iteration is diagnosed against it, as step metrics.
+    client = open_client(runner.uri)
+    history = client.get_metric_history(run.info.run_id, "opi/diag_key_accuracy")
+    assert len(history) == m["partition/iterations"] and all(0 <= h.value <= 1 for h in history)
+    for name in ("diag_missing_rate", "diag_phantom_rate", "diag_uncertain_share", "diag_ari"):
+        assert f"partition/{name}" in m
+
+
+@pytest.mark.slow
+def test_the_minimal_homomorphism_as_the_partition(runner) -> None:
+    """partition_from=minimal: the planning ceiling of a dataset; its partition is the truth."""
+    common = ("env=pucks_stack3", "collect=dqn", "classifier=drn", "thresholds=pucks", "scale=smoke", "pictures=false")
+    runner(*common, "partition_from=minimal")
+    (run,) = finished(runner.runs())
+    m = run.data.metrics
+    assert m["partition/ari"] == 1.0 and m["partition/num_blocks"] == m["partition/minimal_blocks"] == 5
+    assert m["partition/iterations"] == 1 and "plan/mean_episode_reward" in m
+    assert run.data.params["partition_from"] == "minimal"

@@ -480,7 +480,7 @@ class PucksWorldEnv(gym.Env):
             raise NotImplementedError(_UNLABELLED_REASON.format(task=self.task))
         if self.goal_holds():
             return np.full(self.size * self.size, UNKNOWN_LABEL, np.int64)
-        targets = self._action_targets()
+        targets = self.action_targets()
         n_stacks = len(self._stacks)
         table = np.zeros(n_stacks + 2, np.int64)  # index target + 1; 0 -> rejected -> "do nothing"
         if self._held < 0:
@@ -782,7 +782,7 @@ class PucksWorldEnv(gym.Env):
         self._pieces = (free, pieces)
         return self._pieces
 
-    def _action_targets(self) -> np.ndarray:
+    def action_targets(self) -> np.ndarray:
         """``(A,)`` int16 outcome of every action: with an empty hand the index of the stack whose
         top is picked, with a full hand the index of the stack placed onto or ``len(stacks)`` for
         the ground; -1 for a rejected action."""

@@ -128,6 +128,7 @@ def preflight(cfg: RunConfig) -> list[str]:
 
     :raises ConfigError: naming the key and what is allowed.
     """
+    from opi_runner.envs.pucks_abstraction import task_of
     from opi_runner.pipeline.cache import StageCache
     from opi_runner.pipeline.registry import exact_model_for
     from opi_runner.pipeline.stages import check_cached_inputs, check_env, make_env
@@ -165,6 +166,12 @@ def preflight(cfg: RunConfig) -> list[str]:
     # but without an exact model nothing scores its partition, and OPI's guarantee (Lemma 2)
     # is for finite state spaces.
     unscored_continuous = not _finite_observations(space) and exact_model_for(cfg.env.id, env) is None
+    if cfg.partition_from == "minimal" and exact_model_for(cfg.env.id, env) is None and task_of(env) is None:
+        raise ConfigError(
+            f"partition_from=minimal fits the classifier on the minimal homomorphism, which env={cfg.env.name} "
+            "lacks: it needs an exact model (blocks_world, grid_pucks, frozen_lake) or a pucks task with a "
+            "derived one (pucks_stack2, pucks_stack3, pucks_two_stacks, pucks_component3, pucks_stairs3)"
+        )
     env.close()
     if "online" in cfg.stages and not isinstance(space, _ARRAY_SPACES):
         raise ConfigError(

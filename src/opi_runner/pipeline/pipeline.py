@@ -61,6 +61,12 @@ def _pictures(
 
         store = TransitionStore.load(collected.path / "dataset.npz")
         result = load_partition(partitioned)
+        if any("diag_ari" in row for row in result.trace):
+            path = out_dir / "opi_diagnosis.png"
+            viz.plot_opi_diagnosis(
+                result.trace, path, title=f"{cfg.env.name}: OPI per iteration, against the minimal homomorphism"
+            )
+            tracker.log_artifact(path, "pictures")
         for hand in (0, 1):
             rows = np.flatnonzero(store.observations["hand"] == hand)
             if not len(rows):

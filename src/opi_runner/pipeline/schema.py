@@ -39,6 +39,9 @@ TRANSFER_METHODS = ("none", *METHODS)
 DEVICES = ("auto", "cpu", "cuda")
 
 
+PARTITION_SOURCES = ("opi", "minimal")
+
+
 class ConfigError(ValueError):
     """A config value out of range; the message names the key and what is allowed."""
 
@@ -212,6 +215,9 @@ class RunConfig:
     pictures: bool = True
     # In a multirun, skip a job whose identical config already FINISHED in the same experiment.
     resume: bool = True
+    # "opi": the partition stage runs OPI; "minimal": it fits the classifier on the minimal
+    # homomorphism's labels instead (pucks tasks), whose plan is the dataset's planning ceiling.
+    partition_from: str = "opi"
 
     def __post_init__(self) -> None:
         if not self.stages:
@@ -222,6 +228,7 @@ class RunConfig:
         _within("seed", self.seed, 0, 2**32 - 1)
         _one_of("device", self.device, DEVICES)
         _at_least("threads", self.threads, 1)
+        _one_of("partition_from", self.partition_from, PARTITION_SOURCES)
 
 
 def _writable(node: DictConfig) -> DictConfig:

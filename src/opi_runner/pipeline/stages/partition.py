@@ -13,7 +13,7 @@ import numpy as np
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.cached_classifier import CachedFitClassifier
 from opi_runner.pipeline.registry import CLASSIFIERS, ClassifierFactory, exact_model_for
-from opi_runner.pipeline.schema import RunConfig
+from opi_runner.pipeline.schema import ConfigError, RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, require_cached
 from opi_runner.progress import interactive as show_progress
 
@@ -27,6 +27,8 @@ def partition_key(cfg: RunConfig, collected_key: str) -> str:
         "seed": cfg.seed,
         "device": cfg.device,
     }
+    if cfg.partition_from != "opi":
+        spec["partition_from"] = cfg.partition_from
     own = CLASSIFIERS[cfg.classifier.name].settings
     for name in {s.settings for s in CLASSIFIERS.values()} - {None, own}:
         spec["classifier"].pop(name, None)
@@ -58,14 +60,23 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
     require_cached("partition", cache, key, allowed)
 
     def compute(out: Path) -> None:
+        from opi_runner.diagnosis import key_diagnosis
         from opi_runner.experience import TransitionStore
         from opi_runner.opi import online_partition_iteration
 
         store = TransitionStore.load(collected.path / "dataset.npz")
         env = make_env(cfg.env)
         make_classifier = classifier_factory(cfg, env, cache, collected.key)
+        truth = ground_truth(env, store)
+        fixed = minimal_labels(cfg, env, store, truth) if cfg.partition_from == "minimal" else None
         result = online_partition_iteration(
-            store, make_classifier, opi_config(cfg), seed=cfg.seed, progress=show_progress()
+            store,
+            make_classifier,
+            opi_config(cfg),
+            seed=cfg.seed,
+            progress=show_progress(),
+            diagnose=None if truth is None else key_diagnosis(truth.blocks, truth.next_offered),
+            fixed_labels=fixed,
         )
         env.close()
         with open(out / "partition.pkl", "wb") as fh:
@@ -73,6 +84,29 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
 
     path, cached = cache.get_or_compute(key, compute)
     return StageResult(key, path, cached)
+
+
+def ground_truth(env: gym.Env, store: Any, offered: bool = True):
+    """The dataset's :class:`~opi_runner.envs.pucks_abstraction.DatasetTruth`, or None where
+    there is none: not a pucks env, a dataset without layouts, a task not derived."""
+    from opi_runner.envs.pucks_abstraction import dataset_truth, task_of
+
+    if task_of(env) is None or store.next_layouts is None:
+        return None
+    return dataset_truth(env.unwrapped, store.next_layouts, store.rewards, offered=offered)
+
+
+def minimal_labels(cfg: RunConfig, env: gym.Env, store: Any, truth: Any) -> np.ndarray:
+    """The minimal partition's block of every transition: the env's exact model's, else the
+    pucks task's (``partition_from=minimal``; preflight checked that one of them exists)."""
+    from opi_runner.homomorphism import minimal_partition, store_pair_labels
+
+    model = exact_model_for(cfg.env.id, env)
+    if model is not None:
+        return store_pair_labels(store, model, minimal_partition(model))
+    if truth is None:
+        raise ConfigError(f"partition_from=minimal: the dataset of {cfg.env.id} has no layouts to label")
+    return truth.blocks
 
 
 def load_partition(result: StageResult):
@@ -103,17 +137,24 @@ def partition_metrics(cfg: RunConfig, collected: StageResult, result: Any, env: 
     store = TransitionStore.load(collected.path / "dataset.npz")
     model = exact_model_for(cfg.env.id, env)
     reference = None
+    truth = ground_truth(env, store, offered=False)
     if model is not None:
         exact = minimal_partition(model)
         metrics["partition/minimal_blocks"] = float(exact.num_blocks)
         metrics["partition/minimal_state_blocks"] = float(exact.num_state_blocks)
         reference = store_pair_labels(store, model, exact)
-    elif store.labels is not None and np.all(store.labels >= 0):
-        reference = store.labels
+    elif truth is not None:
+        metrics["partition/minimal_blocks"] = float(truth.homomorphism.num_blocks)
+        metrics["partition/minimal_state_blocks"] = float(truth.homomorphism.num_classes)
+        reference = truth.blocks
     if reference is not None:
         scores = score_partition(result.block_labels, reference)
         metrics["partition/ari"] = scores["ari"]
         metrics["partition/nmi"] = scores["nmi"]
         metrics["partition/purity"] = scores["purity"]
         metrics["partition/reference_blocks_visited"] = float(scores["reference_blocks"])
+    # The env's action types (stack, two stacks): a reward-respecting labelling, not a minimal
+    # homomorphism (the minimal stack-3 partition itself scores 0.41-0.49 on it), kept apart.
+    if store.labels is not None and np.all(store.labels >= 0):
+        metrics["partition/ari_action_types"] = score_partition(result.block_labels, store.labels)["ari"]
     return metrics
