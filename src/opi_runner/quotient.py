@@ -11,6 +11,16 @@ For stochastic dynamics (beyond the paper; OPI with ``split="test"``) the quotie
 probabilistic instead: ``P(k | b)`` is the fraction of block ``b``'s transitions whose next
 state has key ``k`` (the maximum-likelihood estimate from counts), ``R(b)`` the block's mean
 reward, and ``Q(b) = R(b) + gamma * sum_k P(k | b) V(k)``.
+
+Per abstract state and block (beyond the paper, ``plan.quotient=state_block``): where the
+partition is not exactly a homomorphism, one block's transitions lead to different keys from
+different abstract states. A "do nothing" of a state that cannot reach the goal shares the block
+of the picks that lead to states that can, and the paper's quotient then credits it with their
+value (by majority vote or by counts), so the policy waits in place. With the key of every
+transition's *state* known, ``P(k' | k, b)`` is estimated per abstract state-action pair from its
+own transitions (pairs without any fall back to ``P(k' | b)``), and
+``Q(k, b) = R(b) + gamma * sum_k' P(k' | k, b) V(k')``. On a homomorphism every pair of a block
+leads to one key and both quotients plan alike.
 """
 
 from __future__ import annotations
@@ -40,6 +50,8 @@ class QuotientMDP:
     :param block_transitions: ``(K, m)`` probability of each abstract next state per block
         (rows sum to 1): a probabilistic quotient MDP; None (default) for the deterministic
         one of ``block_next``. With it, ``block_next`` should be each row's most likely state.
+    :param pair_counts: ``(m, K, m)`` transition counts from each (abstract state, block) pair
+        to each abstract next state (module docstring); enables :meth:`pair_value_iteration`.
     """
 
     def __init__(
@@ -50,6 +62,7 @@ class QuotientMDP:
         goal_state: int = -1,
         start_states: np.ndarray | None = None,
         block_transitions: np.ndarray | None = None,
+        pair_counts: np.ndarray | None = None,
     ) -> None:
         self.keys = np.asarray(keys, dtype=bool)
         self.block_next = np.asarray(block_next, dtype=np.int64)
@@ -68,23 +81,44 @@ class QuotientMDP:
             if block_transitions.shape != (k, m) or not np.allclose(block_transitions.sum(axis=1), 1.0):
                 raise ValueError(f"QuotientMDP: block_transitions must be ({k}, {m}) with rows summing to 1")
         self.block_transitions = block_transitions
+        if pair_counts is not None:
+            pair_counts = np.asarray(pair_counts, dtype=np.float64)
+            if pair_counts.shape != (m, k, m) or (pair_counts < 0).any():
+                raise ValueError(f"QuotientMDP: pair_counts must be ({m}, {k}, {m}) counts >= 0")
+        self.pair_counts = pair_counts
         self._index = {row.tobytes(): i for i, row in enumerate(self.keys)}
 
     @classmethod
-    def from_partition(cls, result: OPIResult, probabilistic: bool | None = None) -> QuotientMDP:
+    def from_partition(
+        cls,
+        result: OPIResult,
+        probabilistic: bool | None = None,
+        state_keys: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> QuotientMDP:
         """The quotient MDP of an OPI partition.
 
         :param probabilistic: estimate ``P(k | b)`` from the transition counts (stochastic
             dynamics) instead of taking each block's majority next state; None (default):
             probabilistic exactly when the partition was found with ``split="test"``.
+        :param state_keys: ``(keys, state_key)`` from :func:`project_state_keys`: the key table
+            (``result.keys`` first) and the key of every transition's state; adds the counts
+            of :meth:`pair_value_iteration`.
         """
-        m, k = result.keys.shape
+        keys, pair_counts = result.keys, None
+        if state_keys is not None:
+            keys, of_state = state_keys
+            if not np.array_equal(keys[: len(result.keys)], result.keys):
+                raise ValueError("state_keys: the key table must start with the partition's keys")
+        m, k = keys.shape
         votes = np.bincount(result.block_labels * m + result.next_keys, minlength=k * m).reshape(k, m)
+        if state_keys is not None:
+            pair_counts = np.zeros((m, k, m))
+            np.add.at(pair_counts, (of_state, result.block_labels, result.next_keys), 1.0)
         starts = np.unique(result.start_keys[result.start_keys >= 0])
         if probabilistic is None:
             probabilistic = result.split == "test"
         transitions = votes / np.maximum(votes.sum(axis=1, keepdims=True), 1) if probabilistic else None
-        return cls(result.keys, votes.argmax(axis=1), result.block_rewards, result.goal_key, starts, transitions)
+        return cls(keys, votes.argmax(axis=1), result.block_rewards, result.goal_key, starts, transitions, pair_counts)
 
     def _expected_next(self, values: np.ndarray) -> np.ndarray:
         """``E[V(next state)]`` of every block."""
@@ -147,6 +181,30 @@ class QuotientMDP:
             absorbing[self.goal_state] = True
         return self._solve(self.block_rewards, absorbing, gamma, tol, max_iterations)
 
+    def pair_value_iteration(self, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000) -> np.ndarray:
+        """Optimal ``Q(k, b)`` of every abstract state and block of its key (module docstring),
+        ``(m, K)``, -inf where ``b`` is not in ``k``'s key; needs ``pair_counts``."""
+        if self.pair_counts is None:
+            raise ValueError("pair_value_iteration needs pair_counts (QuotientMDP.from_partition(..., state_keys=...))")
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        totals = self.pair_counts.sum(axis=2, keepdims=True)
+        per_block = self.pair_counts.sum(axis=0)
+        fallback = per_block / np.maximum(per_block.sum(axis=1, keepdims=True), 1.0)
+        transitions = np.where(totals > 0, self.pair_counts / np.maximum(totals, 1.0), fallback[None, :, :])
+        q = np.zeros(self.keys.shape)
+        for _ in range(max_iterations):
+            values = np.where(self.keys, q, -np.inf).max(axis=1, initial=-np.inf)
+            values = np.where(np.isfinite(values), values, 0.0)
+            if self.goal_state >= 0:
+                values[self.goal_state] = 0.0
+            new = self.block_rewards[None, :] + gamma * (transitions @ values)
+            delta = np.max(np.abs(new - q), initial=0.0)
+            q = new
+            if delta < tol:
+                break
+        return np.where(self.keys, q, -np.inf)
+
     def plan_to(
         self, target_state: int, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000
     ) -> np.ndarray:
@@ -163,6 +221,32 @@ class QuotientMDP:
         else:  # the probability of stepping into the target
             rewards = self.block_transitions[:, target_state].copy()
         return self._solve(rewards, absorbing, gamma, tol, max_iterations)
+
+
+def project_state_keys(
+    result: OPIResult, observations: Any, tc: float, batch_size: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """The key of every transition's *state*, projected with the partition's final classifier
+    (OPI keys only next states): ``(keys, state_key)``, the key table (``result.keys`` first,
+    then keys seen only in states) and ``(n,)`` the id of each state's key. For
+    :meth:`QuotientMDP.from_partition`'s ``state_keys``."""
+    from opi_runner.arrays import unique_rows
+    from opi_runner.opi import _distinct_states, project_states
+    from opi_runner.spaces_util import obs_len
+
+    n = obs_len(observations)
+    rep, rep_of = _distinct_states(observations, np.arange(n))
+    membership = project_states(result.classifier, observations, result.num_blocks, tc, batch_size, rep).membership
+    known = {row.tobytes(): i for i, row in enumerate(result.keys)}
+    distinct, row_of = unique_rows(membership)
+    ids = np.empty(len(distinct), dtype=np.int64)
+    extra = []
+    for i, row in enumerate(distinct):
+        ids[i] = known.setdefault(row.tobytes(), len(result.keys) + len(extra))
+        if ids[i] == len(result.keys) + len(extra):
+            extra.append(row)
+    keys = np.concatenate([result.keys, np.asarray(extra, dtype=bool).reshape(-1, result.keys.shape[1])])
+    return keys, ids[row_of][rep_of]
 
 
 def _single(obs: Any) -> Any:
@@ -195,6 +279,7 @@ class QuotientPolicy:
         tc: float = 0.0,
         rng: np.random.Generator | int | None = None,
         q_values: np.ndarray | None = None,
+        pair_q_values: np.ndarray | None = None,
     ) -> None:
         if not 0.0 <= tc <= 1.0:
             raise ValueError(f"tc must be in [0, 1], got {tc}")
@@ -205,16 +290,29 @@ class QuotientPolicy:
         self.q_values = quotient.value_iteration() if q_values is None else np.asarray(q_values, dtype=np.float64)
         if self.q_values.shape != (quotient.num_blocks,):
             raise ValueError(f"q_values must have shape ({quotient.num_blocks},), got {self.q_values.shape}")
+        self.pair_q_values = None if pair_q_values is None else np.asarray(pair_q_values, dtype=np.float64)
+        if self.pair_q_values is not None and self.pair_q_values.shape != quotient.keys.shape:
+            raise ValueError(f"pair_q_values must have shape {quotient.keys.shape}, got {self.pair_q_values.shape}")
 
     @classmethod
     def from_partition(
-        cls, result: OPIResult, tc: float, rng: np.random.Generator | int | None = None, gamma: float = 0.99
+        cls,
+        result: OPIResult,
+        tc: float,
+        rng: np.random.Generator | int | None = None,
+        gamma: float = 0.99,
+        state_keys: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Self:
         """This policy class on the quotient MDP of an OPI partition (Definition 6), with the
-        Q-values of value iteration at discount ``gamma``: the plan stage's policy."""
-        quotient = QuotientMDP.from_partition(result)
+        Q-values of value iteration at discount ``gamma``: the plan stage's policy.
+
+        :param state_keys: :func:`project_state_keys` of the partition's dataset: plan per
+            abstract state and block (module docstring) where the state's key is known.
+        """
+        quotient = QuotientMDP.from_partition(result, state_keys=state_keys)
         q_values = quotient.value_iteration(gamma=gamma)
-        return cls(quotient, result.classifier, tc=tc, rng=rng, q_values=q_values)
+        pair_q = None if state_keys is None else quotient.pair_value_iteration(gamma=gamma)
+        return cls(quotient, result.classifier, tc=tc, rng=rng, q_values=q_values, pair_q_values=pair_q)
 
     def predict(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(blocks, confidence, keep)``: the ``(A,)`` predicted block and confidence of each
@@ -239,6 +337,12 @@ class QuotientPolicy:
         blocks, confidence, keep = self.predict(obs)
         candidates = np.unique(blocks[keep])
         q = self.q_values[candidates]
+        if self.pair_q_values is not None:
+            membership = np.zeros(self.quotient.num_blocks, dtype=bool)
+            membership[candidates] = True
+            state = self.quotient.state_of_key(membership)
+            if state >= 0:  # a key seen in the data: its own pairs' values
+                q = self.pair_q_values[state, candidates]
         tied = candidates[q >= q.max() - 1e-9 * max(1.0, abs(q.max()))]
         if tied.size > 1:
             # SPEC 7: break ties by confidence, not by set order.

@@ -8,7 +8,7 @@ import pytest
 
 from opi_runner.classifiers import StateActionClassifier
 from opi_runner.opi import OPIResult
-from opi_runner.quotient import MemoQuotientPolicy, QuotientMDP, QuotientPolicy, evaluate
+from opi_runner.quotient import MemoQuotientPolicy, QuotientMDP, QuotientPolicy, evaluate, project_state_keys
 
 FAR, NEAR, GOAL = 0, 1, 2
 
@@ -251,3 +251,78 @@ def test_probabilistic_value_iteration_by_hand():
     assert to_near[0] == pytest.approx(0.5 / (1 - 0.45))  # 1/2 now, else the same again later
     with pytest.raises(ValueError, match="rows summing to 1"):
         QuotientMDP(base.keys, base.block_next, base.block_rewards, GOAL, None, transitions * 2)
+
+
+class PerState(StateActionClassifier):
+    """Predicts ``table[s]`` (one block per action, confidence 1) for integer state ``s``."""
+
+    def __init__(self, table):
+        self.table = np.asarray(table, dtype=np.int64)
+
+    @property
+    def num_actions(self) -> int:
+        return self.table.shape[1]
+
+    def fit(self, states, actions, labels, num_blocks, *, seed):
+        return {"accuracy": 1.0}
+
+    def predict_proba(self, states, actions):
+        raise NotImplementedError
+
+    def predict_all_actions(self, states):
+        rows = self.table[np.asarray(states, dtype=np.int64).reshape(-1)]
+        return rows, np.ones(rows.shape, np.float32)
+
+
+def _waiting_room():
+    """A partition that is not quite a homomorphism (component 3's idealised one at small scale).
+    States: E (0), H_good (1, where the goal placement exists), H_bad (2, where it does not).
+    Blocks: 0 "to E" (E's "do nothing", H's ground placement), 1 "to holding" (E's pick, H's
+    "do nothing"), 2 the goal placement (reward 10), 3 "to E by stacking" (H's stack placement).
+    E picks into H_good 4 times and into H_bad 6 times, so block 1 leads mostly to H_bad."""
+    table = [[1, 0, 0], [0, 1, 2], [0, 1, 3]]  # E {0, 1}, H_good {0, 1, 2}, H_bad {0, 1, 3}
+    steps = [(0, 1, 1)] * 4 + [(0, 1, 2)] * 6 + [(2, 1, 2)] * 10 + [(2, 0, 0)] * 5 + [(2, 3, 0)] * 2
+    steps += [(1, 2, -1)] * 4 + [(0, 0, 0)] * 3  # -1: the goal
+    states, blocks, nexts = (np.array(column) for column in zip(*steps))
+    keys = np.array([[0, 0, 0, 0], [1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 0, 1]], dtype=bool)  # goal, E, H_good, H_bad
+    result = OPIResult(
+        block_labels=blocks,
+        num_blocks=4,
+        block_rewards=np.array([0.0, 0.0, 10.0, 0.0]),
+        classifier=PerState(table),
+        keys=keys,
+        goal_key=0,
+        next_keys=nexts + 1,
+        start_keys=np.where(np.arange(len(states)) == 0, 1, -1),
+        next_confidence=np.ones(len(states), np.float32),
+    )
+    return result, states
+
+
+def test_state_keys_are_projected_onto_the_partitions_key_table():
+    result, states = _waiting_room()
+    keys, of_state = project_state_keys(result, states, tc=0.5)
+    np.testing.assert_array_equal(keys, result.keys)  # every state key is also a next key here
+    np.testing.assert_array_equal(of_state, states + 1)
+    result.classifier = PerState([[1, 0, 0], [0, 1, 2], [2, 2, 2]])  # H_bad now shows a new key {2}
+    keys, of_state = project_state_keys(result, states, tc=0.5)
+    assert len(keys) == 5 and keys[4].tolist() == [False, False, True, False]
+    np.testing.assert_array_equal(of_state[states == 2], 4)
+
+
+def test_state_block_quotient_stops_waiting_where_the_paper_quotient_cannot_tell():
+    result, states = _waiting_room()
+    paper = QuotientPolicy.from_partition(result, tc=0.5, rng=0, gamma=0.9)
+    # Block 1 leads mostly to H_bad, whose key has no goal block: only the goal block has value.
+    np.testing.assert_allclose(paper.q_values[[0, 1, 3]], 0.0)
+    pairs = QuotientPolicy.from_partition(
+        result, tc=0.5, rng=0, gamma=0.9, state_keys=project_state_keys(result, states, 0.5)
+    )
+    q = pairs.pair_q_values
+    assert q[3, 0] > q[3, 1] and q[3, 3] > q[3, 1]  # H_bad: placing back into E beats waiting
+    assert q[1, 1] > q[1, 0]  # E: picking (4 in 10 reach H_good) beats staying
+    assert q[2, 2] == 10.0 and np.isinf(q[0]).all()  # the goal placement; the goal has no action
+    actions, _ = pairs.action_distribution(2)  # H_bad: acts with block 0 (pixel 0), not waits
+    assert actions.tolist() == [0]
+    # Where the pairs agree with their block (a homomorphism), both quotients plan alike.
+    np.testing.assert_allclose(q[2, 2], paper.q_values[2])

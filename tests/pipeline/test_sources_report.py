@@ -31,7 +31,10 @@ def test_sources_table_summary_and_ceilings(tmp_path: Path) -> None:
         _run("stack3", 0, 9.8, 1, partition_from="minimal"),
         _run("stack3", 0, 3.0, 0, counts="all"),
         _run("stairs3", 0, 1.0, 0, partition_from="minimal", explore="1.0"),  # a ceiling alone
-        {"params": {"env.name": "blocks_world", "env.id": "opi/BlocksWorld-v0", "seed": 0}, "metrics": {"plan/mean_episode_reward": 98.0}},
+        {
+            "params": {"env.name": "blocks_world", "env.id": "opi/BlocksWorld-v0", "seed": 0},
+            "metrics": {"plan/mean_episode_reward": 98.0},
+        },
     ]
     uri = make_store(tmp_path, "sources-small", runs)
     assert sources.main(["--tracking-uri", uri, "--out", str(tmp_path), "--no-archive"]) == 0

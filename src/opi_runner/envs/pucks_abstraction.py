@@ -76,7 +76,8 @@ class StateType:
         hand = "holding" if self.holding else "empty hand"
         text = f"{hand}, {'+'.join(map(str, self.heights)) or 'no puck'}"
         if self.links and isinstance(self.links[0], tuple):
-            text += ", links " + " ".join("-".join(map(str, c)) for c in self.links if len(c) > 1)
+            linked = [c for c in self.links if len(c) > 1]
+            text += ", linked " + " ".join("-".join(map(str, c)) for c in linked) if linked else ", unlinked"
         elif self.links:
             text += ", stair"
         return text
@@ -254,7 +255,7 @@ class PucksHomomorphism:
             names.append(
                 "goal"
                 if cls == self.goal_class
-                else f"-> {' | '.join(members)}" + (f" (r {reward:g})" if reward else "")
+                else f"-> {' or '.join(members)}" + (f" (r {reward:g})" if reward else "")
             )
         return names
 
@@ -476,3 +477,24 @@ def dataset_truth(
     else:
         next_offered = homomorphism.class_blocks[next_classes]
     return DatasetTruth(homomorphism, blocks, next_classes, next_offered)
+
+
+def describe(task: PucksTask) -> str:
+    """The homomorphism as markdown: its abstract states (their types) and blocks."""
+    hom = minimal_homomorphism(task)
+    lines = [
+        f"{task.task} with {task.num_pucks} pucks: {hom.num_classes} abstract states (goal included), "
+        f"{hom.num_blocks} blocks",
+        "",
+        "| block | reward | leads to |",
+        "|---|---|---|",
+    ]
+    for b, ((reward, _), name) in enumerate(zip(hom.blocks, hom.block_names())):
+        lines.append(f"| {b} | {reward:g} | {name.removeprefix('-> ').split(' (r')[0]} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m opi_runner.envs.pucks_abstraction stack 3
+    import sys
+
+    print(describe(PucksTask(sys.argv[1], int(sys.argv[2]))))

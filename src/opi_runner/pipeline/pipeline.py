@@ -132,7 +132,7 @@ def run_pipeline(cfg: RunConfig, tracker: Tracker, output_dir: str | None) -> di
                 {f"opi/{k}": float(v) for k, v in row.items() if k != "iteration" and isinstance(v, (int, float))}, step
             )
     if partitioned is not None and "plan" in need:
-        planned = plan_stage(cfg, cache, partitioned)
+        planned = plan_stage(cfg, cache, partitioned, collected)
         cache_tags["opi.cache.plan"] = planned.key
         summary.update(planned.metrics)
     transferred = None

@@ -40,6 +40,7 @@ DEVICES = ("auto", "cpu", "cuda")
 
 
 PARTITION_SOURCES = ("opi", "minimal")
+QUOTIENTS = ("block", "state_block")
 
 
 class ConfigError(ValueError):
@@ -128,10 +129,15 @@ class ClassifierConfig:
 class PlanConfig:
     episodes: int = 50
     gamma: float = 0.99
+    # "block": the paper's quotient (Definition 6: each block leads to its transitions' majority
+    # key); "state_block": transitions estimated per abstract state and block from counts
+    # (opi_runner.quotient's module docstring).
+    quotient: str = "state_block"
 
     def __post_init__(self) -> None:
         _at_least("episodes", self.episodes, 1)
         _within("gamma", self.gamma, 0.0, 1.0)
+        _one_of("quotient", self.quotient, QUOTIENTS)
 
 
 @dataclass

@@ -103,18 +103,44 @@ def rows(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
         ceiling = ceilings.get(s.dataset)
         used.add(s.dataset)
         cells = [_number(s.metrics, key, digits) for _, key, digits in COLUMNS]
-        table.append([s.env, *s.setting, str(s.seed), *cells, _number(ceiling.metrics, "plan/mean_episode_reward", 1) if ceiling else ""])
+        table.append(
+            [
+                s.env,
+                *s.setting,
+                str(s.seed),
+                *cells,
+                _number(ceiling.metrics, "plan/mean_episode_reward", 1) if ceiling else "",
+            ]
+        )
     for dataset, s in sorted(ceilings.items()):
         if dataset in used:
             continue
         cells = [_number(s.metrics, key, digits) if key.startswith("collect/") else "" for _, key, digits in COLUMNS]
-        table.append([s.env, s.setting[0], "(minimal)", "", "", str(s.seed), *cells, _number(s.metrics, "plan/mean_episode_reward", 1)])
+        table.append(
+            [
+                s.env,
+                s.setting[0],
+                "(minimal)",
+                "",
+                "",
+                str(s.seed),
+                *cells,
+                _number(s.metrics, "plan/mean_episode_reward", 1),
+            ]
+        )
     return header, table
 
 
 def summary(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
     """Per task and setting: seeds converged, mean planning reward (range), mean ceiling."""
-    header = ["task", *(name for _, name in SETTINGS), "seeds", "converged", "plan reward (mean, range)", "ceiling (mean)"]
+    header = [
+        "task",
+        *(name for _, name in SETTINGS),
+        "seeds",
+        "converged",
+        "plan reward (mean, range)",
+        "ceiling (mean)",
+    ]
     groups: dict[tuple[str, tuple[str, ...]], list[Source]] = {}
     for s in found:
         if not s.ceiling:

@@ -39,15 +39,26 @@ class StartRecorder(gym.Wrapper):
         return obs, info
 
 
-def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> StageResult:
+def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult, collected: StageResult) -> StageResult:
     """Writes ``metrics.json``, ``episodes.json`` and ``quotient.pkl``."""
     key = plan_key(cfg, partitioned.key)
 
     def compute(out: Path) -> None:
-        from opi_runner.quotient import QuotientPolicy, evaluate
+        from opi_runner.experience import TransitionStore
+        from opi_runner.quotient import QuotientPolicy, evaluate, project_state_keys
 
+        result = load_partition(partitioned)
+        state_keys = None
+        if cfg.plan.quotient == "state_block":
+            store = TransitionStore.load(collected.path / "dataset.npz")
+            batch = cfg.thresholds.projection_batch_size
+            state_keys = project_state_keys(result, store.observations, cfg.thresholds.tc, batch)
         policy = QuotientPolicy.from_partition(
-            load_partition(partitioned), tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), gamma=cfg.plan.gamma
+            result,
+            tc=cfg.thresholds.tc,
+            rng=np.random.default_rng(cfg.seed),
+            gamma=cfg.plan.gamma,
+            state_keys=state_keys,
         )
         quotient = policy.quotient
         env = StartRecorder(make_env(cfg.env))
