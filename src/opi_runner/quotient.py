@@ -181,29 +181,62 @@ class QuotientMDP:
             absorbing[self.goal_state] = True
         return self._solve(self.block_rewards, absorbing, gamma, tol, max_iterations)
 
-    def pair_value_iteration(self, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000) -> np.ndarray:
-        """Optimal ``Q(k, b)`` of every abstract state and block of its key (module docstring),
-        ``(m, K)``, -inf where ``b`` is not in ``k``'s key; needs ``pair_counts``."""
+    def _pair_transitions(self) -> np.ndarray:
+        """``(m, K, m)`` ``P(k' | k, b)``: each pair's own counts, else its block's (all states)."""
         if self.pair_counts is None:
-            raise ValueError("pair_value_iteration needs pair_counts (QuotientMDP.from_partition(..., state_keys=...))")
-        if not 0.0 <= gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+            raise ValueError(
+                "planning per state and block needs pair_counts (QuotientMDP.from_partition(..., state_keys=...))"
+            )
         totals = self.pair_counts.sum(axis=2, keepdims=True)
         per_block = self.pair_counts.sum(axis=0)
         fallback = per_block / np.maximum(per_block.sum(axis=1, keepdims=True), 1.0)
-        transitions = np.where(totals > 0, self.pair_counts / np.maximum(totals, 1.0), fallback[None, :, :])
+        return np.where(totals > 0, self.pair_counts / np.maximum(totals, 1.0), fallback[None, :, :])
+
+    def _solve_pairs(
+        self,
+        rewards: np.ndarray,
+        transitions: np.ndarray,
+        absorbing: np.ndarray,
+        gamma: float,
+        tol: float,
+        max_iterations: int,
+    ) -> np.ndarray:
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
         q = np.zeros(self.keys.shape)
         for _ in range(max_iterations):
             values = np.where(self.keys, q, -np.inf).max(axis=1, initial=-np.inf)
-            values = np.where(np.isfinite(values), values, 0.0)
-            if self.goal_state >= 0:
-                values[self.goal_state] = 0.0
-            new = self.block_rewards[None, :] + gamma * (transitions @ values)
+            values = np.where(np.isfinite(values) & ~absorbing, values, 0.0)
+            new = rewards + gamma * (transitions @ values)
             delta = np.max(np.abs(new - q), initial=0.0)
             q = new
             if delta < tol:
                 break
         return np.where(self.keys, q, -np.inf)
+
+    def pair_value_iteration(self, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000) -> np.ndarray:
+        """Optimal ``Q(k, b)`` of every abstract state and block of its key (module docstring),
+        ``(m, K)``, -inf where ``b`` is not in ``k``'s key; needs ``pair_counts``."""
+        transitions = self._pair_transitions()
+        absorbing = np.zeros(self.num_states, dtype=bool)
+        if self.goal_state >= 0:
+            absorbing[self.goal_state] = True
+        rewards = np.broadcast_to(self.block_rewards[None, :], self.keys.shape)
+        return self._solve_pairs(rewards, transitions, absorbing, gamma, tol, max_iterations)
+
+    def pair_plan_to(
+        self, target_state: int, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000
+    ) -> np.ndarray:
+        """:meth:`plan_to` per abstract state and block: ``Q(k, b)`` for reaching ``target_state``
+        (reward: the probability of stepping into it), ``(m, K)``; needs ``pair_counts``."""
+        if not 0 <= target_state < self.num_states:
+            raise ValueError(f"target_state must be in [0, {self.num_states}), got {target_state}")
+        transitions = self._pair_transitions()
+        absorbing = np.zeros(self.num_states, dtype=bool)
+        absorbing[target_state] = True
+        if self.goal_state >= 0:
+            absorbing[self.goal_state] = True
+        return self._solve_pairs(transitions[:, :, target_state], transitions, absorbing, gamma, tol, max_iterations)
 
     def plan_to(
         self, target_state: int, gamma: float = 0.99, tol: float = 1e-3, max_iterations: int = 100_000

@@ -326,3 +326,20 @@ def test_state_block_quotient_stops_waiting_where_the_paper_quotient_cannot_tell
     assert actions.tolist() == [0]
     # Where the pairs agree with their block (a homomorphism), both quotients plan alike.
     np.testing.assert_allclose(q[2, 2], paper.q_values[2])
+
+
+def test_pair_plan_to_is_the_options_policy_per_state_and_block():
+    from opi_runner.transfer.options import OptionSet
+
+    result, states = _waiting_room()
+    quotient = QuotientMDP.from_partition(result, state_keys=project_state_keys(result, states, 0.5))
+    to_good = quotient.pair_plan_to(2, gamma=0.9)  # the option whose target is H_good's key
+    assert to_good[1, 1] > to_good[1, 0]  # from E: pick (4 in 10 land in H_good)
+    assert to_good[3, 0] > to_good[3, 1]  # from H_bad: back to E, not wait
+    assert np.isinf(to_good[0]).all()
+    options = OptionSet.from_quotient(quotient, result.classifier, tc=0.5, rng=0, gamma=0.9)
+    np.testing.assert_allclose(options[2].policy.pair_q_values, to_good)
+    plain = OptionSet.from_quotient(QuotientMDP.from_partition(result), result.classifier, tc=0.5, rng=0)
+    assert plain[2].policy.pair_q_values is None  # the paper's options: per block
+    with pytest.raises(ValueError, match="needs pair_counts"):
+        QuotientMDP.from_partition(result).pair_plan_to(2)

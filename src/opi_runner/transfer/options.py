@@ -206,7 +206,15 @@ class OptionSet(Sequence[Option]):
         options = [
             Option(
                 target,
-                QuotientPolicy(quotient, cached, tc=tc, rng=generator, q_values=quotient.plan_to(target, gamma=gamma)),
+                QuotientPolicy(
+                    quotient,
+                    cached,
+                    tc=tc,
+                    rng=generator,
+                    q_values=quotient.plan_to(target, gamma=gamma),
+                    # Per abstract state and block where the quotient has their counts.
+                    pair_q_values=None if quotient.pair_counts is None else quotient.pair_plan_to(target, gamma=gamma),
+                ),
                 max_length=max_length,
             )
             for target in range(quotient.num_states)

@@ -37,6 +37,8 @@ def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str
     if cfg.transfer.method == "share_weights":
         return stage_key("transfer", spec, {"collect": collected_key})
     spec["tc"] = cfg.thresholds.tc
+    if cfg.plan.quotient != "block":  # the options plan in the source's quotient
+        spec["quotient"] = cfg.plan.quotient
     assert partitioned_key is not None  # options read its partition
     return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
 
@@ -52,13 +54,22 @@ def transfer_stage(
     assert target is not None  # preflight checks it
 
     def compute(out: Path) -> None:
-        from opi_runner.quotient import QuotientMDP
+        from opi_runner.experience import TransitionStore
+        from opi_runner.quotient import QuotientMDP, project_state_keys
         from opi_runner.transfer import TransferSource, train_on_target
 
         reads: dict[str, Any] = {}
         if partitioned is not None:
             result = load_partition(partitioned)
-            reads.update(quotient=QuotientMDP.from_partition(result), classifier=result.classifier)
+            state_keys = None
+            if cfg.plan.quotient == "state_block" and collected is not None:
+                store = TransitionStore.load(collected.path / "dataset.npz")
+                state_keys = project_state_keys(
+                    result, store.observations, cfg.thresholds.tc, cfg.thresholds.projection_batch_size
+                )
+            reads.update(
+                quotient=QuotientMDP.from_partition(result, state_keys=state_keys), classifier=result.classifier
+            )
         if collected is not None and (collected.path / "dqn.zip").exists():
             reads["dqn_path"] = collected.path / "dqn.zip"
         source = TransferSource(tc=cfg.thresholds.tc, **reads)
