@@ -61,6 +61,7 @@ CASES = [
     (["env.max_blocks=1"], "env.max_blocks=1"),
     (["plan.episodes=0"], "plan.episodes=0"),
     (["plan.gamma=1.5"], "plan.gamma=1.5"),
+    (["plan.quotient=exact"], "plan.quotient='exact' is not allowed; it must be one of block, state_block"),
     (["device=tpu"], "device='tpu' is not allowed; it must be one of auto, cpu, cuda"),
     (["threads=0"], "threads=0"),
     (["seed=-1"], "seed=-1 is not allowed; it must be in [0, 4294967295]"),
