@@ -11,16 +11,22 @@ OVERRIDES ?=
 PYTEST_ARGS ?=
 # The MLflow store the reproduce-* multiruns write and the report-* targets read.
 TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
-# Where the reports write.
-OUT ?= results
-# A report reads the store's finished runs and the run archive committed beside its results
-# ($(OUT)/runs/<experiment>.jsonl), and writes their union back: a store lives in one checkout,
-# the archive carries a table's runs from one checkout (session, machine) to the next.
+# Where the reports write: results/<experiment>/ (table1-small, fig5-smoke, ...), one folder per
+# scale, unless OUT=DIR. A report reads the store's finished runs and the run archive committed
+# beside its results (<folder>/runs/<experiment>.jsonl), and writes their union back: a store lives in one
+# checkout, the archive carries a table's runs from one checkout or machine to the next. A report
+# whose runs are not those of a committed archive refuses to replace its results unless FORCE=1.
+OUT ?=
+FORCE ?=
+# Without SCALE on the command line a reproduce-* says what it would run and asks first (YES=1:
+# start without asking; with no terminal it stops); with SCALE it says so and starts.
+YES ?=
 # What every reproduce-* multirun gets: the experiment <report>-<scale> in that store, run from a
 # frozen snapshot of HEAD, or of FROZEN_COMMIT=<commit> to resume a run begun there
 # (scripts/frozen.sh): edits made meanwhile cannot reach its jobs; the store stays this checkout's.
 FROZEN_MULTIRUN = scripts/frozen.sh $(CURDIR)/$(PY) run.py -m tracking.uri=$(TRACKING_URI)
-REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) --out $(OUT) --tracking-uri $(TRACKING_URI)
+REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force) --tracking-uri $(TRACKING_URI)
+PLAN = $(PY) -m opi_runner.reports.plan $(1) --scale $(SCALE) --make '$(2)' $(if $(filter file default,$(origin SCALE)),$(if $(YES),,--ask))
 
 .PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 reproduce-precision report-precision blocks-world-budget
 
@@ -32,15 +38,16 @@ help:
 	@echo "make lint      ruff check and ruff format --check only"
 	@echo "make bench     environment, classifier and DQN throughput"
 	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
-	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
+	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/fig3-<scale>/"
 	@echo "make reproduce-fig3 SCALE=... FIG3=wolfe      the same with failures 0.2: split test vs paper's rule"
-	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
-	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the store and results/runs/ (no job runs)"
-	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5.{csv,png}"
-	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the store and results/runs/ (no job runs)"
-	@echo "make reproduce-precision SCALE=... the DQN in float32 and bfloat16, same seeds, results/precision.*"
-	@echo "make report-precision SCALE=...   rebuild the precision files from the store and results/runs/"
-	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks_world_budget.*"
+	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1-<scale>/table1.{md,csv,tex}"
+	@echo "make report-table1 SCALE=...      rebuild the Table 1 files from the store and the folder's runs/ (no job runs)"
+	@echo "make reproduce-fig5 SCALE=...     Figure 5 grids, then results/fig5-<scale>/fig5.{csv,md,png}"
+	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the store and the folder's runs/ (no job runs)"
+	@echo "make reproduce-precision SCALE=... the DQN in float32 and bfloat16, same seeds, results/precision-<scale>/"
+	@echo "make report-precision SCALE=...   rebuild the precision files from the store and the folder's runs/"
+	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks-world-budget/"
+	@echo "  reproduce-* without SCALE: says what SCALE=small runs and asks (YES=1 starts it); reports: FORCE=1, OUT=DIR"
 
 install: $(STAMP)
 
@@ -95,6 +102,7 @@ ui: install
 # (resume) and reuses cached stages. A failing multirun still writes the report, then fails.
 # Table 1: 10 pairs x 3 methods x trials (10 at paper scale); a GPU job beyond smoke.
 reproduce-table1: install
+	@$(call PLAN,table1,$@)
 	$(FROZEN_MULTIRUN) +sweep=table1_$(SCALE) tracking.experiment=table1-$(SCALE) $(OVERRIDES); \
 	status=$$?; $(call REPORT,table1) && exit $$status
 
@@ -104,6 +112,7 @@ report-table1: install
 # Figure 5: T_a x T_c grids on the 3 tasks with DQN experience (small: the two panels; paper: the
 # full grid).
 reproduce-fig5: install
+	@$(call PLAN,fig5,$@)
 	status=0; for t in $(basename $(notdir $(wildcard multirun_templates/sweep/fig5_$(SCALE)*.yaml))); do \
 	  $(FROZEN_MULTIRUN) +sweep=$$t tracking.experiment=fig5-$(SCALE) $(OVERRIDES) || status=1; done; \
 	$(call REPORT,fig5) && exit $$status
@@ -113,6 +122,7 @@ report-fig5: install
 
 # The DQN's learning in float32 against mixed precision (collect.dqn.precision=bfloat16).
 reproduce-precision: install
+	@$(call PLAN,precision,$@)
 	$(FROZEN_MULTIRUN) +sweep=precision_$(SCALE) tracking.experiment=precision-$(SCALE) $(OVERRIDES); \
 	status=$$?; $(call REPORT,precision) && exit $$status
 
@@ -120,15 +130,17 @@ report-precision: install
 	$(call REPORT,precision)
 
 # Figure 3: 100 online runs (python run.py env=blocks_world +experiment=fig3 seed=i each).
-# FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe.*
+# FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe-<scale>/
 FIG3_NAME = fig3$(if $(FIG3),_$(FIG3))
 reproduce-fig3: install
+	@$(call PLAN,$(FIG3_NAME),$@$(if $(FIG3), FIG3=$(FIG3)))
 	$(FROZEN_MULTIRUN) +experiment=$(FIG3_NAME) +sweep=$(FIG3_NAME)_$(SCALE) tracking.experiment=$(FIG3_NAME)-$(SCALE) $(OVERRIDES); \
 	status=$$?; $(call REPORT,fig3) --name $(FIG3_NAME) && exit $$status
 
 # Blocks world: how many uniform random steps OPI needs to find the exact minimal partition.
 blocks-world-budget: install
-	$(PY) scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2 3 4
+	$(PY) scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2 3 4 \
+	    --out $(or $(OUT),results/blocks-world-budget)/blocks_world_budget
 
 clean:
 	rm -rf outputs multirun .cache .pytest_cache

@@ -30,7 +30,7 @@ Usage::
 
     .venv/bin/python scripts/blocks_world_budget.py --steps 3000 5000 7500 10000 15000 --seeds 0 1 2
     .venv/bin/python scripts/blocks_world_budget.py --failure-probability 0.2 --split test \\
-        --steps 20000 50000 100000 --seeds 0 1 2 3 4 --out results/blocks_world_budget_failure
+        --steps 20000 50000 100000 --seeds 0 1 2 3 4 --out results/stochastic-budget/blocks_world_budget_failure
 """
 
 from __future__ import annotations
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         "--split", choices=["exact", "test"], default="exact", help="OPI split rule (test: for stochastic dynamics)"
     )
     parser.add_argument("--alpha", type=float, default=1e-6, help="level of the split test (--split test)")
-    parser.add_argument("--out", type=Path, default=Path("results/blocks_world_budget"))
+    parser.add_argument("--out", type=Path, default=Path("results/blocks-world-budget/blocks_world_budget"))
     args = parser.parse_args(argv)
     if min(args.steps) < 1:
         parser.error(f"--steps must be >= 1, got {min(args.steps)}")

@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", choices=["exact", "test"], default="test")
     parser.add_argument("--alpha", type=float, default=1e-6, help="level of the split test")
     parser.add_argument("--max-blocks", type=int, default=400, help="OPI's block cap")
-    parser.add_argument("--out", type=Path, default=Path("results/frozen_lake_budget"))
+    parser.add_argument("--out", type=Path, default=Path("results/frozen-lake-budget/frozen_lake_budget"))
     args = parser.parse_args(argv)
     if min(args.steps) < 1:
         parser.error(f"--steps must be >= 1, got {min(args.steps)}")

@@ -8,5 +8,5 @@ kwargs:
   map_name: 4x4
   is_slippery: false
 collect_steps: {smoke: 500, small: 3000, paper: 3000}
-# Slippery 8x8 has ~190 minimal blocks (results/frozen_lake_budget_8x8.md).
+# Slippery 8x8 has ~190 minimal blocks (results/frozen-lake-budget/frozen_lake_budget_8x8.md).
 max_blocks: 400

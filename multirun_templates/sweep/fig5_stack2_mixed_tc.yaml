@@ -1,5 +1,5 @@
 # @package _global_
-# Figure 5's right panel on 2-puck stacking at small scale (results/fig5.png): T_c swept at
+# Figure 5's right panel on 2-puck stacking at small scale (results/fig5-small-stack2/fig5.png): T_c swept at
 # T_a = 100 (see fig5_stack2_mixed_ta). y = plan/mean_episode_reward.
 #   python run.py -m +sweep=fig5_stack2_mixed_tc tracking.experiment=fig5-small-stack2
 #   python -m opi_runner.reports.fig5 --scale small --experiment fig5-small-stack2

@@ -29,11 +29,12 @@ def test_pipeline_and_reports_use_it() -> None:
     from omegaconf import OmegaConf
 
     from opi_runner.pipeline.resolvers import register_resolvers
-    from opi_runner.reports.store import report_parser
+    from opi_runner.reports.store import parsed_out, report_parser
 
     register_resolvers()
     assert OmegaConf.create({"r": "${project_root:}"}).r == str(project_root())
-    assert report_parser(None).parse_args([]).out == project_root() / "results"
+    args = report_parser(None).parse_args([])
+    assert parsed_out(args, "table1-small") == project_root() / "results" / "table1-small"
 
 
 def test_the_stage_cache_is_the_configs_cache_dir() -> None:

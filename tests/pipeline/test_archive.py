@@ -186,8 +186,8 @@ COMMITTED = {
 def test_the_committed_tables_are_what_their_archive_gives(tmp_path, experiment: str) -> None:
     """Every number of the committed table comes from the committed runs: the report, on the
     archive alone (no store: a fresh clone), writes the committed files byte for byte."""
-    results = Path(__file__).resolve().parents[2] / "results"
-    out = tmp_path / "results"
+    results = Path(__file__).resolve().parents[2] / "results" / experiment
+    out = tmp_path / experiment
     (out / "runs").mkdir(parents=True)
     shutil.copy(results / "runs" / f"{experiment}.jsonl", out / "runs")
     report, scale = experiment.rsplit("-", 1)

@@ -83,7 +83,7 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
     out = tmp_path / "results"
     args = ["--scale", "smoke", "--tracking-uri", runner.uri, "--no-archive", "--out", str(out)]
     assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache"), "--plan"]) == 0
-    text = (out / "blocks_fig5-smoke.md").read_text()
+    text = (out / "blocks.md").read_text()
     assert text.count("#### pucks_stack2, seed 0, T_a = ") == 1 and "Skipped" not in text
     names = label_names("stack", 2)
     rows = [
@@ -107,9 +107,9 @@ def test_report_reads_a_runs_partition_and_dataset_from_the_stage_cache(runner, 
     assert blocks.main([*args, "--cache-dir", str(tmp_path / "cache"), "--plan", "most-confident"]) == 0
     assert (
         "Planning replayed with the chosen block's most confident action ("
-        in (out / "blocks_fig5-smoke_most-confident.md").read_text()
+        in (out / "blocks_most-confident.md").read_text()
     )
-    assert (out / "blocks_fig5-smoke.md").read_text() == text
+    assert (out / "blocks.md").read_text() == text
 
     skipped, tables = blocks.report([run], lambda r: [tmp_path / "elsewhere"])
     assert tables == 0 and "its stage cache entries are not in" in skipped

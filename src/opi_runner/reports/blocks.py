@@ -1,6 +1,6 @@
 """Learned blocks against the ground truth: which of the task's action types each OPI block holds.
 
-    python -m opi_runner.reports.blocks --scale small    # results/blocks_fig5-small.md
+    python -m opi_runner.reports.blocks --scale small    # results/fig5-small/blocks.md
     python -m opi_runner.reports.blocks --experiment table1-small --env pucks_stack3
 
 For each finished run of the experiment (``fig5-<scale>`` unless ``--experiment`` names another;
@@ -37,7 +37,7 @@ import numpy as np
 from opi_runner.project import project_root, snapshot_dir, stage_cache
 from opi_runner.quotient import QuotientPolicy, evaluate
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.store import Run, env_kwargs, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, env_kwargs, latest_per, parsed_runs, report_parser
 
 #: The params that name one partition (a task, a cell, a seed): its latest run counts.
 RUN_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    stored = report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=False)
+    stored = parsed_runs(args, experiment, update=False)
     # Runs that built no partition (Table 1's baselines, share-weights) have nothing to show.
     runs = latest_per([r for r in stored if PARTITION_TAG in r.tags], RUN_PARAMS)
     root = project_root()
@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args.out.mkdir(parents=True, exist_ok=True)
     # A replay by another rule than the paper's gets a file of its own beside the paper's.
-    out = args.out / f"blocks_{experiment}{'' if args.plan in (None, 'sample') else '_' + args.plan}.md"
+    out = args.out / f"blocks{'' if args.plan in (None, 'sample') else '_' + args.plan}.md"
     out.write_text(head + text)
     print(f"wrote {out} ({tables} runs with a table)")
     return 0

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser
 
 # The reference code's horizontal line: "the highest mean reward per time step reached by
 # Wolfe et al." (SPEC 6; the constant is not explained there).
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"{args.name}-{args.scale}"
-    runs = online_runs(report_runs(args.tracking_uri, experiment, HISTORY, parsed_archive(args, experiment)))
+    runs = online_runs(parsed_runs(args, experiment, HISTORY))
     write_outputs(runs, args.out, args.scale, args.name)
     name = args.name
     print(f"{name} ({args.scale}): {len(runs)} runs -> {args.out}/{name}.csv, {name}_blocks.csv, {name}.png")

@@ -23,7 +23,8 @@ import numpy as np
 
 from opi_runner.project import project_root
 from opi_runner.reports.markdown import md_section
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.plan import sweep_values
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
 Job = tuple[str, int, float, int]  # (env, ta, tc, seed): one run of the grid
@@ -57,15 +58,6 @@ def sweep_templates(scale: str, root: Path) -> list[Path]:
     """The scale's Figure 5 sweep templates, as ``make reproduce-fig5 SCALE=<scale>`` runs them:
     ``multirun_templates/sweep/fig5_<scale>*.yaml``."""
     return sorted((root / "multirun_templates" / "sweep").glob(f"fig5_{scale}*.yaml"))
-
-
-def sweep_values(text: object) -> list[str]:
-    """The values of one sweeper param as the templates write them: ``range(stop)``,
-    ``range(start, stop[, step])`` or a comma list (a single value too)."""
-    text = str(text).strip()
-    if text.startswith("range(") and text.endswith(")"):
-        return [str(v) for v in range(*(int(a) for a in text[len("range(") : -1].split(",")))]
-    return [v.strip() for v in text.split(",")]
 
 
 def sweep_jobs(template: Path) -> list[Job]:
@@ -205,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     templates = sweep_templates(args.scale, project_root()) if args.experiment is None else []
     grid = [job for template in templates for job in sweep_jobs(template)]
     runs = latest_per(
-        report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment), update=not args.todo),
+        parsed_runs(args, experiment, writes=not args.todo),
         CELL_PARAMS,
     )
     if args.todo:

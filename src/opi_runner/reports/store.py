@@ -111,9 +111,61 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = (), missin
     return runs
 
 
+def results_dir(experiment: str, root: Path | None = None) -> Path:
+    """Where the report of ``experiment`` writes: ``results/<experiment>/`` (``table1-small``,
+    ``fig5-smoke``, ...), so that the results of one scale never replace another's."""
+    return (project_root() if root is None else root) / "results" / experiment
+
+
 def archive_path(out: Path, experiment: str) -> Path:
-    """Where a report keeps the runs behind it: ``<out>/runs/<experiment>.jsonl``."""
+    """Where a report keeps the runs behind it: ``<out>/runs/<experiment>.jsonl``, beside what it
+    wrote (named by its experiment, so that a folder given to two experiments never mixes their runs)."""
     return out / "runs" / f"{experiment}.jsonl"
+
+
+def committed_archive(out: Path, experiment: str) -> Path | None:
+    """``experiment``'s archive in ``out`` when git tracks it (committed results), else None."""
+    import subprocess
+
+    path = archive_path(out, experiment)
+    if not path.is_file():
+        return None
+    try:
+        tracked = subprocess.run(
+            ["git", "ls-files", "--error-unmatch", path.name],
+            cwd=path.parent,
+            capture_output=True,
+            check=False,
+        )
+    except OSError:  # no git: nothing is known to be committed
+        return None
+    return path if tracked.returncode == 0 else None
+
+
+def refuse_other_runs(out: Path, experiment: str, runs: Sequence[Run], force: bool) -> None:
+    """Stop a report that would replace committed results with ones made from other runs.
+
+    The committed results of ``out`` are made from the runs of its committed archive; a report
+    whose runs differ (a rerun's or another scale's runs in the store, ``--no-archive``) would
+    rewrite them with other numbers. Without ``force`` that is refused before anything is
+    written, naming what differs and how to go on.
+
+    :raises SystemExit: the runs differ from a committed archive's and ``force`` is False.
+    """
+    committed = committed_archive(out, experiment)
+    if committed is None or force:
+        return
+    kept = {r.run_id for r in read_archive(committed)}
+    used = {r.run_id for r in runs}
+    if used == kept:
+        return
+    added, dropped = len(used - kept), len(kept - used)
+    raise SystemExit(
+        f"error: {out} holds committed results made from the {len(kept)} runs of {committed}; this report's "
+        f"runs differ ({added} not in it, {dropped} of it left out), so it would replace them. Nothing written. "
+        "Give the report its own place (--out DIR, or OUT=DIR for make), or replace them on purpose: "
+        "--force (FORCE=1 for make)."
+    )
 
 
 def read_archive(path: Path) -> list[Run]:
@@ -173,11 +225,21 @@ def write_archive(path: Path, runs: Sequence[Run]) -> None:
 
 
 def report_runs(
-    uri: str, experiment: str, history: Sequence[str], archive: Path | None, *, update: bool = True
+    uri: str,
+    experiment: str,
+    history: Sequence[str],
+    archive: Path | None,
+    *,
+    update: bool = True,
+    out: Path | None = None,
+    force: bool = False,
 ) -> list[Run]:
     """A report's runs: the store's finished runs of ``experiment`` and those kept in
     ``archive`` (a run in both counts once, as the store has it), oldest first; the union is
     written back to ``archive`` (unless ``update`` is False: a query that writes nothing).
+
+    A report that writes into ``out`` first checks that its runs are those of the committed
+    archive there, if any (:func:`refuse_other_runs`; ``force`` replaces them anyway).
 
     The archive is committed with the report's results: a store lives in one checkout, and a
     table that takes several sessions' runs (Table 1, Figure 5) would otherwise lose the runs of
@@ -190,6 +252,8 @@ def report_runs(
     merged = {r.run_id: r for r in kept}
     merged.update({r.run_id: r for r in stored})
     runs = sorted(merged.values(), key=lambda r: r.start_time)
+    if out is not None:
+        refuse_other_runs(out, experiment, runs, force)
     if archive is not None and update:
         write_archive(archive, runs)
     return runs
@@ -209,11 +273,14 @@ def latest_per(runs: Sequence[Run], keys: Sequence[str] | Callable[[Run], Hashab
 
 
 def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
-    """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
+    """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``,
+    ``--archive``, ``--force``."""
     root = project_root()
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", choices=list(scales), default="small")
-    parser.add_argument("--out", type=Path, default=root / "results")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="where to write (default: results/<experiment>/, one folder per scale)"
+    )
     parser.add_argument("--tracking-uri", default=f"sqlite:///{root / 'mlflow.db'}")
     parser.add_argument("--experiment", default=None, help="MLflow experiment (default: <report>-<scale>)")
     parser.add_argument(
@@ -224,11 +291,37 @@ def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "p
         "(default: <out>/runs/<experiment>.jsonl; --no-archive: the store's runs only)",
     )
     parser.add_argument("--no-archive", action="store_true", help="read and write no archive")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace committed results in <out> even when this report's runs are not those of its committed archive",
+    )
     return parser
+
+
+def parsed_out(args: argparse.Namespace, experiment: str) -> Path:
+    """The folder ``args`` name for ``experiment``'s results (:func:`report_parser`): ``--out``,
+    or ``results/<experiment>/``; it is set on ``args.out`` too."""
+    if args.out is None:
+        args.out = results_dir(experiment)
+    return args.out
 
 
 def parsed_archive(args: argparse.Namespace, experiment: str) -> Path | None:
     """The archive ``args`` name for ``experiment`` (:func:`report_parser`), None for none."""
     if args.no_archive:
         return None
-    return args.archive or archive_path(args.out, experiment)
+    return args.archive or archive_path(parsed_out(args, experiment), experiment)
+
+
+def parsed_runs(
+    args: argparse.Namespace, experiment: str, history: Sequence[str] = (), *, writes: bool = True, update: bool = True
+) -> list[Run]:
+    """:func:`report_runs` as ``args`` ask (:func:`report_parser`): their store, archive and
+    ``--force``; a report that ``writes`` into ``args.out`` is checked against its committed
+    archive first, one that does not (a query) neither checks nor updates the archive."""
+    out = parsed_out(args, experiment)
+    archive = parsed_archive(args, experiment)
+    if not writes:
+        return report_runs(args.tracking_uri, experiment, history, archive, update=False)
+    return report_runs(args.tracking_uri, experiment, history, archive, update=update, out=out, force=args.force)

@@ -4,7 +4,7 @@
     python -m opi_runner.reports.table1 --scale small
 
 Reads the MLflow experiment ``table1-<scale>`` and the runs committed in its archive
-(``<out>/runs/table1-<scale>.jsonl``, :func:`~opi_runner.reports.store.report_runs`) and
+(``<out>/runs/table1-<scale>.jsonl``, ``out`` by default ``results/table1-<scale>/``, :func:`~opi_runner.reports.store.report_runs`) and
 writes ``table1.md``, ``table1.csv`` and ``table1.tex``: mean +- std of the trials that reached the target ("(k/n)" when only k of n did, or n is below the row's trials),
 "-" where none did, bold where Welch's t-test (scipy) gives P < 0.1 against both baselines, a
 dagger where the log-rank test over all trials does with options sooner, and the paper's numbers
@@ -33,7 +33,7 @@ import numpy as np
 
 from opi_runner.reports import stats
 from opi_runner.reports.markdown import md_section, md_table
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, latest_per, parsed_archive, parsed_runs, report_parser
 from opi_runner.transfer.config import TransferConfig
 
 if TYPE_CHECKING:
@@ -828,7 +828,7 @@ def main(argv: list[str] | None = None) -> int:
     archive = parsed_archive(args, experiment)
     # --todo is a query, not a report: no histories to draw, and the archive is left as it is.
     history = () if args.todo else HISTORY
-    runs = latest_per(report_runs(args.tracking_uri, experiment, history, archive, update=not args.todo), trial_key)
+    runs = latest_per(parsed_runs(args, experiment, history, writes=not args.todo), trial_key)
     if args.todo:
         print("\n".join(todo_overrides(trials_to_run(runs, trials))))
         return 0
