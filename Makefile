@@ -15,7 +15,7 @@ TRACKING_URI ?= sqlite:///$(CURDIR)/mlflow.db
 # scale, unless OUT=DIR. A report reads the store's finished runs and the run archive committed
 # beside its results (<folder>/runs/<experiment>.jsonl), and writes their union back: a store lives in one
 # checkout, the archive carries a table's runs from one checkout or machine to the next. A report
-# whose runs are not those of a committed archive refuses to replace its results unless FORCE=1.
+# never replaces a committed file with other content unless FORCE=1 (docs/reproducibility.md).
 OUT ?=
 FORCE ?=
 # Without SCALE on the command line a reproduce-* says what it would run and asks first (YES=1:

@@ -37,7 +37,7 @@ import numpy as np
 from opi_runner.project import project_root, snapshot_dir, stage_cache
 from opi_runner.quotient import QuotientPolicy, evaluate
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.store import Run, env_kwargs, latest_per, parsed_runs, report_parser
+from opi_runner.reports.store import Run, env_kwargs, latest_per, parsed_runs, report_parser, write_results
 
 #: The params that name one partition (a task, a cell, a seed): its latest run counts.
 RUN_PARAMS = ("env.name", "thresholds.ta", "thresholds.tc", "seed")
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"fig5-{args.scale}"
-    stored = parsed_runs(args, experiment, update=False)
+    stored = parsed_runs(args, experiment)
     # Runs that built no partition (Table 1's baselines, share-weights) have nothing to show.
     runs = latest_per([r for r in stored if PARTITION_TAG in r.tags], RUN_PARAMS)
     root = project_root()
@@ -319,11 +319,10 @@ def main(argv: list[str] | None = None) -> int:
         "Rows: the task's action types (`label_names`); columns: the learned state-action blocks; "
         "counts of the dataset's transitions. `python -m opi_runner.reports.blocks` wrote it.\n\n"
     )
-    args.out.mkdir(parents=True, exist_ok=True)
     # A replay by another rule than the paper's gets a file of its own beside the paper's.
-    out = args.out / f"blocks{'' if args.plan in (None, 'sample') else '_' + args.plan}.md"
-    out.write_text(head + text)
-    print(f"wrote {out} ({tables} runs with a table)")
+    name = f"blocks{'' if args.plan in (None, 'sample') else '_' + args.plan}.md"
+    write_results(args.out, lambda out: (out / name).write_text(head + text), force=args.force)
+    print(f"wrote {args.out / name} ({tables} runs with a table)")
     return 0
 
 

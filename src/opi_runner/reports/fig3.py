@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser, write_report
 
 # The reference code's horizontal line: "the highest mean reward per time step reached by
 # Wolfe et al." (SPEC 6; the constant is not explained there).
@@ -170,8 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     experiment = args.experiment or f"{args.name}-{args.scale}"
-    runs = online_runs(parsed_runs(args, experiment, HISTORY))
-    write_outputs(runs, args.out, args.scale, args.name)
+    stored = parsed_runs(args, experiment, HISTORY)
+    runs = online_runs(stored)
+    write_report(args, experiment, stored, lambda out: write_outputs(runs, out, args.scale, args.name))
     name = args.name
     print(f"{name} ({args.scale}): {len(runs)} runs -> {args.out}/{name}.csv, {name}_blocks.csv, {name}.png")
     return 0

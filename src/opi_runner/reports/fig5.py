@@ -24,7 +24,7 @@ import numpy as np
 from opi_runner.project import project_root
 from opi_runner.reports.markdown import md_section
 from opi_runner.reports.plan import sweep_values
-from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser, write_report
 
 Cells = dict[tuple[int, float], tuple[float, float, int]]  # (ta, tc) -> (mean, std, seeds)
 Job = tuple[str, int, float, int]  # (env, ta, tc, seed): one run of the grid
@@ -196,10 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     # What is left is the scale's own grid: a report of another experiment (--experiment) has none.
     templates = sweep_templates(args.scale, project_root()) if args.experiment is None else []
     grid = [job for template in templates for job in sweep_jobs(template)]
-    runs = latest_per(
-        parsed_runs(args, experiment, writes=not args.todo),
-        CELL_PARAMS,
-    )
+    stored = parsed_runs(args, experiment)
+    runs = latest_per(stored, CELL_PARAMS)
     if args.todo:
         if not templates:
             parser.error(f"--todo needs the scale's own experiment: no sweep templates for {experiment!r}")
@@ -207,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     table = grid_table(planning_runs(runs))
     todo = ([t.stem for t in templates], len(set(grid)), jobs_to_run(runs, grid)) if templates else None
-    write_outputs(table, args.out, args.scale, todo)
+    write_report(args, experiment, stored, lambda out: write_outputs(table, out, args.scale, todo))
     print(f"wrote {args.out}/fig5.csv, fig5.md and fig5.png ({len(table)} grid cells)")
     return 0
 

@@ -34,7 +34,7 @@ import numpy as np
 from opi_runner.dqn.config import PRECISIONS
 from opi_runner.reports.markdown import md_table
 from opi_runner.reports.stats import difference_text, welch_p
-from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser, write_report
 from opi_runner.transfer.metrics import steps_to_success_rate
 
 PRECISION = "collect.dqn.precision"
@@ -238,10 +238,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = report_parser(__doc__)
     args = parser.parse_args(argv)
     experiment = args.experiment or f"precision-{args.scale}"
-    found = trials(parsed_runs(args, experiment, (EPISODES,)))
+    stored = parsed_runs(args, experiment, (EPISODES,))
+    found = trials(stored)
     if not found:
         raise SystemExit(f"error: no finished DQN collection job in {experiment!r}")
-    write_outputs(found, args.out)
+    write_report(args, experiment, stored, lambda out: write_outputs(found, out))
     print(f"wrote {args.out}/precision.csv, precision.md and precision.png ({len(found)} jobs)")
     return 0
 

@@ -123,51 +123,6 @@ def archive_path(out: Path, experiment: str) -> Path:
     return out / "runs" / f"{experiment}.jsonl"
 
 
-def committed_archive(out: Path, experiment: str) -> Path | None:
-    """``experiment``'s archive in ``out`` when git tracks it (committed results), else None."""
-    import subprocess
-
-    path = archive_path(out, experiment)
-    if not path.is_file():
-        return None
-    try:
-        tracked = subprocess.run(
-            ["git", "ls-files", "--error-unmatch", path.name],
-            cwd=path.parent,
-            capture_output=True,
-            check=False,
-        )
-    except OSError:  # no git: nothing is known to be committed
-        return None
-    return path if tracked.returncode == 0 else None
-
-
-def refuse_other_runs(out: Path, experiment: str, runs: Sequence[Run], force: bool) -> None:
-    """Stop a report that would replace committed results with ones made from other runs.
-
-    The committed results of ``out`` are made from the runs of its committed archive; a report
-    whose runs differ (a rerun's or another scale's runs in the store, ``--no-archive``) would
-    rewrite them with other numbers. Without ``force`` that is refused before anything is
-    written, naming what differs and how to go on.
-
-    :raises SystemExit: the runs differ from a committed archive's and ``force`` is False.
-    """
-    committed = committed_archive(out, experiment)
-    if committed is None or force:
-        return
-    kept = {r.run_id for r in read_archive(committed)}
-    used = {r.run_id for r in runs}
-    if used == kept:
-        return
-    added, dropped = len(used - kept), len(kept - used)
-    raise SystemExit(
-        f"error: {out} holds committed results made from the {len(kept)} runs of {committed}; this report's "
-        f"runs differ ({added} not in it, {dropped} of it left out), so it would replace them. Nothing written. "
-        "Give the report its own place (--out DIR, or OUT=DIR for make), or replace them on purpose: "
-        "--force (FORCE=1 for make)."
-    )
-
-
 def read_archive(path: Path) -> list[Run]:
     """The runs of an archive (:func:`write_archive`), oldest first; none if it does not exist.
 
@@ -225,21 +180,12 @@ def write_archive(path: Path, runs: Sequence[Run]) -> None:
 
 
 def report_runs(
-    uri: str,
-    experiment: str,
-    history: Sequence[str],
-    archive: Path | None,
-    *,
-    update: bool = True,
-    out: Path | None = None,
-    force: bool = False,
+    uri: str, experiment: str, history: Sequence[str], archive: Path | None, *, update: bool = True
 ) -> list[Run]:
     """A report's runs: the store's finished runs of ``experiment`` and those kept in
     ``archive`` (a run in both counts once, as the store has it), oldest first; the union is
-    written back to ``archive`` (unless ``update`` is False: a query that writes nothing).
-
-    A report that writes into ``out`` first checks that its runs are those of the committed
-    archive there, if any (:func:`refuse_other_runs`; ``force`` replaces them anyway).
+    written back to ``archive`` (unless ``update`` is False: a query that writes nothing;
+    a report writes it with its results instead, :func:`write_results`).
 
     The archive is committed with the report's results: a store lives in one checkout, and a
     table that takes several sessions' runs (Table 1, Figure 5) would otherwise lose the runs of
@@ -252,8 +198,6 @@ def report_runs(
     merged = {r.run_id: r for r in kept}
     merged.update({r.run_id: r for r in stored})
     runs = sorted(merged.values(), key=lambda r: r.start_time)
-    if out is not None:
-        refuse_other_runs(out, experiment, runs, force)
     if archive is not None and update:
         write_archive(archive, runs)
     return runs
@@ -314,14 +258,83 @@ def parsed_archive(args: argparse.Namespace, experiment: str) -> Path | None:
     return args.archive or archive_path(parsed_out(args, experiment), experiment)
 
 
-def parsed_runs(
-    args: argparse.Namespace, experiment: str, history: Sequence[str] = (), *, writes: bool = True, update: bool = True
-) -> list[Run]:
-    """:func:`report_runs` as ``args`` ask (:func:`report_parser`): their store, archive and
-    ``--force``; a report that ``writes`` into ``args.out`` is checked against its committed
-    archive first, one that does not (a query) neither checks nor updates the archive."""
-    out = parsed_out(args, experiment)
+def parsed_runs(args: argparse.Namespace, experiment: str, history: Sequence[str] = ()) -> list[Run]:
+    """:func:`report_runs` of the store and archive ``args`` name (:func:`report_parser`),
+    writing nothing: the report writes the archive with its results (:func:`write_report`)."""
+    parsed_out(args, experiment)
+    return report_runs(args.tracking_uri, experiment, history, parsed_archive(args, experiment), update=False)
+
+
+def write_report(
+    args: argparse.Namespace, experiment: str, runs: Sequence[Run], write: Callable[[Path], object]
+) -> None:
+    """Write a report's results into ``args.out`` and its runs into its archive, as
+    :func:`write_results` allows (``--force``)."""
     archive = parsed_archive(args, experiment)
-    if not writes:
-        return report_runs(args.tracking_uri, experiment, history, archive, update=False)
-    return report_runs(args.tracking_uri, experiment, history, archive, update=update, out=out, force=args.force)
+    kept = None if archive is None else (archive, runs)
+    write_results(parsed_out(args, experiment), write, force=args.force, archive=kept)
+
+
+def _tracked(path: Path) -> bool:
+    """Whether git tracks ``path`` (a committed result); False outside a repository or without git."""
+    import subprocess
+
+    try:
+        found = subprocess.run(
+            ["git", "ls-files", "--error-unmatch", "--", path.name], cwd=path.parent, capture_output=True, check=False
+        )
+    except OSError:
+        return False
+    return found.returncode == 0
+
+
+def write_results(
+    out: Path,
+    write: Callable[[Path], object],
+    *,
+    force: bool = False,
+    archive: tuple[Path, Sequence[Run]] | None = None,
+) -> None:
+    """``write(folder)`` into a staging folder beside ``out``, then what it wrote into ``out``
+    (and the runs into ``archive``), so that committed results are never replaced by others.
+
+    A file git tracks is replaced only where its content stays the same, or with ``force``: if
+    any would change, nothing is written and the report stops, naming them. Results that come
+    out as committed (a faithful rerun) leave a committed archive as it is too, so that
+    ``git status`` stays clean; the new runs stay in the store. Untracked files (another scale's
+    folder, a scratch ``--out``) are written freely.
+
+    :raises SystemExit: a tracked file would change and ``force`` is False.
+    """
+    import os
+    import shutil
+    import tempfile
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+    try:
+        write(staging)
+        moves = {out / p.relative_to(staging): p for p in sorted(staging.rglob("*")) if p.is_file()}
+        if archive is not None:
+            write_archive(staging / ".runs.jsonl", archive[1])
+            moves[archive[0]] = staging / ".runs.jsonl"
+        changed = [t for t, p in moves.items() if t.is_file() and t.read_bytes() != p.read_bytes() and _tracked(t)]
+        results = [t for t in changed if archive is None or t != archive[0]]
+        if results and not force:
+            names = ", ".join(str(t.relative_to(out)) for t in results)
+            raise SystemExit(
+                f"error: this report would replace committed results in {out} with other numbers ({names}). "
+                "Nothing written. Give it its own place (--out DIR, or OUT=DIR for make), or replace them on "
+                "purpose: --force (FORCE=1 for make)."
+            )
+        if archive is not None and archive[0] in changed and not results and not force:
+            print(f"the results are the committed ones: {archive[0]} is left as committed (--force adds the new runs)")
+            del moves[archive[0]]
+        for target, staged in moves.items():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.replace(staged, target)
+            except OSError:  # another filesystem (an --archive elsewhere)
+                shutil.copyfile(staged, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

@@ -33,7 +33,7 @@ import numpy as np
 
 from opi_runner.reports import stats
 from opi_runner.reports.markdown import md_section, md_table
-from opi_runner.reports.store import Run, latest_per, parsed_archive, parsed_runs, report_parser
+from opi_runner.reports.store import Run, latest_per, parsed_archive, parsed_runs, report_parser, write_report
 from opi_runner.transfer.config import TransferConfig
 
 if TYPE_CHECKING:
@@ -828,23 +828,25 @@ def main(argv: list[str] | None = None) -> int:
     archive = parsed_archive(args, experiment)
     # --todo is a query, not a report: no histories to draw, and the archive is left as it is.
     history = () if args.todo else HISTORY
-    runs = latest_per(parsed_runs(args, experiment, history, writes=not args.todo), trial_key)
+    stored = parsed_runs(args, experiment, history)
+    runs = latest_per(stored, trial_key)
     if args.todo:
         print("\n".join(todo_overrides(trials_to_run(runs, trials))))
         return 0
     curves = pair_curves(curve_trials(runs))
     cells = collect_cells(transfer_trials(runs))
-    rows = write_tables(
-        cells,
-        args.out,
-        args.scale,
-        source_rows(runs),
-        metric_text(curves),
-        run_spans(runs),
-        (trials, trials_to_run(runs, trials)),
-        quotient_rows(runs),
-    )
-    pictures = write_curves(curves, args.out, args.scale)
+    written: dict[str, list] = {}
+
+    def write(out: Path) -> None:
+        todo = (trials, trials_to_run(runs, trials))
+        spans = run_spans(runs)
+        written["rows"] = write_tables(
+            cells, out, args.scale, source_rows(runs), metric_text(curves), spans, todo, quotient_rows(runs)
+        )
+        written["pictures"] = write_curves(curves, out, args.scale)
+
+    write_report(args, experiment, stored, write)
+    rows, pictures = written["rows"], written["pictures"]
     print((args.out / "table1.md").read_text())
     print(
         f"wrote {args.out}/table1.md, table1.csv, table1.tex ({len(rows)} rows), table1_significance.csv, "
