@@ -99,12 +99,12 @@ def test_a_report_refuses_to_replace_committed_results_made_from_other_runs(tmp_
     uri = _later_store(tmp_path)  # a rerun of the same trial: the latest run would replace it
     with pytest.raises(
         SystemExit,
-        match=r"would replace committed results in .*table1-small with other numbers \(table1.csv, table1.md",
+        match=r"would replace committed results in .*table1-small with other ones \(table1.csv, table1.md",
     ):
         table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(out)])
     assert (out / "table1.csv").read_text() == committed and archive.read_text() == kept  # nothing written
     assert [p.name for p in out.parent.iterdir()] == ["table1-small"]  # nor left behind
-    # The store's runs alone (--no-archive) are other numbers too.
+    # The store's runs alone (--no-archive) are other results too.
     with pytest.raises(SystemExit, match="--force \\(FORCE=1 for make\\)"):
         table1.main(["--scale", "small", "--tracking-uri", uri, "--out", str(out), "--no-archive"])
     # A query writes nothing and is never refused.
@@ -117,7 +117,7 @@ def test_a_report_refuses_to_replace_committed_results_made_from_other_runs(tmp_
 
 def test_a_faithful_rerun_leaves_the_committed_files_as_they_are(tmp_path: Path, capsys) -> None:
     """New runs with the committed numbers (a deterministic study run again on a fresh clone):
-    the report goes through, and neither its results nor the committed archive change."""
+    the report goes through, and neither its results, its pictures nor the committed archive change."""
     repo = tmp_path / "repo"
     out = repo / "results" / "fig5-small"
     out.mkdir(parents=True)
@@ -127,9 +127,11 @@ def test_a_faithful_rerun_leaves_the_committed_files_as_they_are(tmp_path: Path,
         uri = make_store(tmp_path / where, "fig5-small", [_cell(100, 7.0)])  # a new run id each time
         assert fig5.main(["--scale", "small", "--tracking-uri", uri, "--out", str(out)]) == 0
         if where == "first":
+            picture = (out / "fig5.png").read_bytes()
+            (out / "fig5.png").write_bytes(picture + b"another caption")  # a picture from other code or times
             _git(repo, "add", ".")
             _git(repo, "commit", "-qm", "results")
-    assert "left as committed" in capsys.readouterr().out
+    assert "left as committed: fig5.png, " in capsys.readouterr().out
     status = subprocess.run(["git", "status", "--porcelain"], cwd=repo, capture_output=True, text=True, check=True)
     assert status.stdout == ""
     assert len(read_archive(out / "runs" / "fig5-small.jsonl")) == 1

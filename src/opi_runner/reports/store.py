@@ -299,10 +299,11 @@ def write_results(
     (and the runs into ``archive``), so that committed results are never replaced by others.
 
     A file git tracks is replaced only where its content stays the same, or with ``force``: if
-    any would change, nothing is written and the report stops, naming them. Results that come
-    out as committed (a faithful rerun) leave a committed archive as it is too, so that
-    ``git status`` stays clean; the new runs stay in the store. Untracked files (another scale's
-    folder, a scratch ``--out``) are written freely.
+    a table (any file but a picture or the archive) would change, nothing is written and the
+    report stops, naming them. Tables that come out as committed (a faithful rerun) leave the
+    committed pictures and archive as they are too, so that ``git status`` stays clean (a
+    picture's bytes also depend on what its caption says, e.g. a run's time; the new runs stay in
+    the store). Untracked files (another scale's folder, a scratch ``--out``) are written freely.
 
     :raises SystemExit: a tracked file would change and ``force`` is False.
     """
@@ -319,17 +320,20 @@ def write_results(
             write_archive(staging / ".runs.jsonl", archive[1])
             moves[archive[0]] = staging / ".runs.jsonl"
         changed = [t for t, p in moves.items() if t.is_file() and t.read_bytes() != p.read_bytes() and _tracked(t)]
-        results = [t for t in changed if archive is None or t != archive[0]]
-        if results and not force:
-            names = ", ".join(str(t.relative_to(out)) for t in results)
+        kept = [t for t in changed if t.suffix == ".png" or (archive is not None and t == archive[0])]
+        tables = [t for t in changed if t not in kept]
+        if tables and not force:
+            names = ", ".join(str(t.relative_to(out)) for t in tables)
             raise SystemExit(
-                f"error: this report would replace committed results in {out} with other numbers ({names}). "
+                f"error: this report would replace committed results in {out} with other ones ({names}). "
                 "Nothing written. Give it its own place (--out DIR, or OUT=DIR for make), or replace them on "
                 "purpose: --force (FORCE=1 for make)."
             )
-        if archive is not None and archive[0] in changed and not results and not force:
-            print(f"the results are the committed ones: {archive[0]} is left as committed (--force adds the new runs)")
-            del moves[archive[0]]
+        if kept and not force:
+            names = ", ".join(str(t.relative_to(out) if t.is_relative_to(out) else t) for t in kept)
+            print(f"the tables are the committed ones; left as committed: {names} (--force replaces them)")
+            for target in kept:
+                del moves[target]
         for target, staged in moves.items():
             target.parent.mkdir(parents=True, exist_ok=True)
             try:
