@@ -111,8 +111,15 @@ def finished_runs(uri: str, experiment: str, history: Sequence[str] = (), missin
     return runs
 
 
+def results_dir(experiment: str, root: Path | None = None) -> Path:
+    """Where the report of ``experiment`` writes: ``results/<experiment>/`` (``table1-small``,
+    ``fig5-smoke``, ...), so that the results of one scale never replace another's."""
+    return (project_root() if root is None else root) / "results" / experiment
+
+
 def archive_path(out: Path, experiment: str) -> Path:
-    """Where a report keeps the runs behind it: ``<out>/runs/<experiment>.jsonl``."""
+    """Where a report keeps the runs behind it: ``<out>/runs/<experiment>.jsonl``, beside what it
+    wrote (named by its experiment, so that a folder given to two experiments never mixes their runs)."""
     return out / "runs" / f"{experiment}.jsonl"
 
 
@@ -177,7 +184,8 @@ def report_runs(
 ) -> list[Run]:
     """A report's runs: the store's finished runs of ``experiment`` and those kept in
     ``archive`` (a run in both counts once, as the store has it), oldest first; the union is
-    written back to ``archive`` (unless ``update`` is False: a query that writes nothing).
+    written back to ``archive`` (unless ``update`` is False: a query that writes nothing;
+    a report writes it with its results instead, :func:`write_results`).
 
     The archive is committed with the report's results: a store lives in one checkout, and a
     table that takes several sessions' runs (Table 1, Figure 5) would otherwise lose the runs of
@@ -209,11 +217,14 @@ def latest_per(runs: Sequence[Run], keys: Sequence[str] | Callable[[Run], Hashab
 
 
 def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "paper")) -> argparse.ArgumentParser:
-    """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``."""
+    """``--scale`` (the experiment is ``<report>-<scale>``), ``--out``, ``--tracking-uri``,
+    ``--archive``, ``--force``."""
     root = project_root()
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", choices=list(scales), default="small")
-    parser.add_argument("--out", type=Path, default=root / "results")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="where to write (default: results/<experiment>/, one folder per scale)"
+    )
     parser.add_argument("--tracking-uri", default=f"sqlite:///{root / 'mlflow.db'}")
     parser.add_argument("--experiment", default=None, help="MLflow experiment (default: <report>-<scale>)")
     parser.add_argument(
@@ -224,11 +235,110 @@ def report_parser(doc: str | None, scales: Sequence[str] = ("smoke", "small", "p
         "(default: <out>/runs/<experiment>.jsonl; --no-archive: the store's runs only)",
     )
     parser.add_argument("--no-archive", action="store_true", help="read and write no archive")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace committed results in <out> even when this report's runs are not those of its committed archive",
+    )
     return parser
+
+
+def parsed_out(args: argparse.Namespace, experiment: str) -> Path:
+    """The folder ``args`` name for ``experiment``'s results (:func:`report_parser`): ``--out``,
+    or ``results/<experiment>/``; it is set on ``args.out`` too."""
+    if args.out is None:
+        args.out = results_dir(experiment)
+    return args.out
 
 
 def parsed_archive(args: argparse.Namespace, experiment: str) -> Path | None:
     """The archive ``args`` name for ``experiment`` (:func:`report_parser`), None for none."""
     if args.no_archive:
         return None
-    return args.archive or archive_path(args.out, experiment)
+    return args.archive or archive_path(parsed_out(args, experiment), experiment)
+
+
+def parsed_runs(args: argparse.Namespace, experiment: str, history: Sequence[str] = ()) -> list[Run]:
+    """:func:`report_runs` of the store and archive ``args`` name (:func:`report_parser`),
+    writing nothing: the report writes the archive with its results (:func:`write_report`)."""
+    parsed_out(args, experiment)
+    return report_runs(args.tracking_uri, experiment, history, parsed_archive(args, experiment), update=False)
+
+
+def write_report(
+    args: argparse.Namespace, experiment: str, runs: Sequence[Run], write: Callable[[Path], object]
+) -> None:
+    """Write a report's results into ``args.out`` and its runs into its archive, as
+    :func:`write_results` allows (``--force``)."""
+    archive = parsed_archive(args, experiment)
+    kept = None if archive is None else (archive, runs)
+    write_results(parsed_out(args, experiment), write, force=args.force, archive=kept)
+
+
+def _tracked(path: Path) -> bool:
+    """Whether git tracks ``path`` (a committed result); False outside a repository or without git."""
+    import subprocess
+
+    try:
+        found = subprocess.run(
+            ["git", "ls-files", "--error-unmatch", "--", path.name], cwd=path.parent, capture_output=True, check=False
+        )
+    except OSError:
+        return False
+    return found.returncode == 0
+
+
+def write_results(
+    out: Path,
+    write: Callable[[Path], object],
+    *,
+    force: bool = False,
+    archive: tuple[Path, Sequence[Run]] | None = None,
+) -> None:
+    """``write(folder)`` into a staging folder beside ``out``, then what it wrote into ``out``
+    (and the runs into ``archive``), so that committed results are never replaced by others.
+
+    A file git tracks is replaced only where its content stays the same, or with ``force``: if
+    a table (any file but a picture or the archive) would change, nothing is written and the
+    report stops, naming them. Tables that come out as committed (a faithful rerun) leave the
+    committed pictures and archive as they are too, so that ``git status`` stays clean (a
+    picture's bytes also depend on what its caption says, e.g. a run's time; the new runs stay in
+    the store). Untracked files (another scale's folder, a scratch ``--out``) are written freely.
+
+    :raises SystemExit: a tracked file would change and ``force`` is False.
+    """
+    import os
+    import shutil
+    import tempfile
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+    try:
+        write(staging)
+        moves = {out / p.relative_to(staging): p for p in sorted(staging.rglob("*")) if p.is_file()}
+        if archive is not None:
+            write_archive(staging / ".runs.jsonl", archive[1])
+            moves[archive[0]] = staging / ".runs.jsonl"
+        changed = [t for t, p in moves.items() if t.is_file() and t.read_bytes() != p.read_bytes() and _tracked(t)]
+        kept = [t for t in changed if t.suffix == ".png" or (archive is not None and t == archive[0])]
+        tables = [t for t in changed if t not in kept]
+        if tables and not force:
+            names = ", ".join(str(t.relative_to(out)) for t in tables)
+            raise SystemExit(
+                f"error: this report would replace committed results in {out} with other ones ({names}). "
+                "Nothing written. Give it its own place (--out DIR, or OUT=DIR for make), or replace them on "
+                "purpose: --force (FORCE=1 for make)."
+            )
+        if kept and not force:
+            names = ", ".join(str(t.relative_to(out) if t.is_relative_to(out) else t) for t in kept)
+            print(f"the tables are the committed ones; left as committed: {names} (--force replaces them)")
+            for target in kept:
+                del moves[target]
+        for target, staged in moves.items():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.replace(staged, target)
+            except OSError:  # another filesystem (an --archive elsewhere)
+                shutil.copyfile(staged, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
