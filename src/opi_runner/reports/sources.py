@@ -10,9 +10,10 @@ Jobs with ``partition_from=minimal`` (the classifier fitted on the minimal homom
 are the dataset's planning ceiling: they get a column of their own beside the OPI job of the same
 dataset. A summary gives, per task and setting, the seeds converged and the mean planning reward.
 
-Writes ``sources.md`` and ``sources.csv`` under ``--out``.
+Writes ``sources.md`` and ``sources.csv`` into ``results/<experiment>/`` (``--out``), with the
+run archive beside them (``runs/<experiment>.jsonl``).
 
-    python -m opi_runner.reports.sources --experiment issue30-small --out results/sources-small
+    python -m opi_runner.reports.sources --scale small
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from opi_runner.reports.markdown import md_table
-from opi_runner.reports.store import Run, latest_per, parsed_archive, report_parser, report_runs
+from opi_runner.reports.store import Run, latest_per, parsed_runs, report_parser, write_report
 
 # The settings that tell two jobs of one task apart (the grid of this report).
 SETTINGS = (
@@ -194,10 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = report_parser(__doc__)
     args = parser.parse_args(argv)
     experiment = args.experiment or f"sources-{args.scale}"
-    found = sources(report_runs(args.tracking_uri, experiment, (), parsed_archive(args, experiment)))
+    stored = parsed_runs(args, experiment)
+    found = sources(stored)
     if not found:
         raise SystemExit(f"error: no finished pucks job that planned in {experiment!r}")
-    write_outputs(found, args.out, experiment)
+    write_report(args, experiment, stored, lambda out: write_outputs(found, out, experiment))
     print(f"wrote {args.out}/sources.md and sources.csv ({len(found)} jobs)")
     return 0
 
