@@ -28,7 +28,7 @@ FROZEN_MULTIRUN = scripts/frozen.sh $(CURDIR)/$(PY) run.py -m tracking.uri=$(TRA
 REPORT = $(PY) -m opi_runner.reports.$(1) --scale $(SCALE) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force) --tracking-uri $(TRACKING_URI)
 PLAN = $(PY) -m opi_runner.reports.plan $(1) --scale $(SCALE) --make '$(2)' $(if $(filter file default,$(origin SCALE)),$(if $(YES),,--ask))
 
-.PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 reproduce-precision report-precision blocks-world-budget
+.PHONY: install run test test-cluster lint bench ui clean help reproduce-fig3 reproduce-table1 report-table1 reproduce-fig5 report-fig5 reproduce-precision report-precision reproduce-sources report-sources blocks-world-budget
 
 help:
 	@echo "make install   create .venv (CPU torch $(TORCH_VERSION) first), install opi-runner[dev]"
@@ -46,6 +46,8 @@ help:
 	@echo "make report-fig5 SCALE=...        rebuild the Figure 5 files from the store and the folder's runs/ (no job runs)"
 	@echo "make reproduce-precision SCALE=... the DQN in float32 and bfloat16, same seeds, results/precision-<scale>/"
 	@echo "make report-precision SCALE=...   rebuild the precision files from the store and the folder's runs/"
+	@echo "make reproduce-sources SCALE=...   OPI's sources (3-puck tasks, 2-puck stacking) and their ceilings, results/sources-<scale>/"
+	@echo "make report-sources SCALE=...      rebuild the sources table from the store and the folder's runs/"
 	@echo "make blocks-world-budget          random-experience budget vs exact partition, results/blocks-world-budget/"
 	@echo "  reproduce-* without SCALE: says what SCALE=small runs and asks (YES=1 starts it); reports: FORCE=1, OUT=DIR"
 
@@ -128,6 +130,17 @@ reproduce-precision: install
 
 report-precision: install
 	$(call REPORT,precision)
+
+# OPI's sources job by job (converged, ARI against the minimal homomorphism, the key diagnosis,
+# planning) beside each dataset's planning ceiling (docs/abstraction.md).
+reproduce-sources: install
+	@$(call PLAN,sources,$@)
+	status=0; for t in $(basename $(notdir $(wildcard multirun_templates/sweep/sources_$(SCALE)*.yaml))); do \
+	  $(FROZEN_MULTIRUN) +sweep=$$t tracking.experiment=sources-$(SCALE) $(OVERRIDES) || status=1; done; \
+	$(call REPORT,sources) && exit $$status
+
+report-sources: install
+	$(call REPORT,sources)
 
 # Figure 3: 100 online runs (python run.py env=blocks_world +experiment=fig3 seed=i each).
 # FIG3=wolfe: Wolfe's setting (moves fail w.p. 0.2), split test and the paper's rule, results/fig3_wolfe-<scale>/
