@@ -8,10 +8,12 @@
 # schedule (10 000 steps, SPEC 5) and a 20 000-step budget, which with stop_at_target lets the
 # late trials finish (the paper's baselines need 3 400-10 200 steps).
 # Sources: 10 000 DQN steps with uniform exploration never build a 3-puck goal (0 rewarded
-# transitions in 500 episodes); the paper trains them for 800 000 steps. Here the collecting
-# DQN's exploratory actions are random state-changing ones (guided exploration, collection
-# only; greedy actions are the DQN's own): 3-puck stacking then reaches ~60% greedy success
-# in 10 000 steps (collect/greedy_success_rate).
+# transitions in 500 episodes); the paper trains them for 800 000 steps. Here half of the
+# collecting DQN's exploratory actions are random state-changing ones and half uniform pixels
+# (guided exploration, collection only; greedy actions are the DQN's own): the state-changing
+# half builds goals (3-puck stacking: ~450 goal transitions, ~0.5 greedy success in 10 000
+# steps), the uniform half gives the DRN the "do nothing" pixels away from the pucks that it
+# needs to ground actions (docs/abstraction.md; at 1.0 planning in the exact quotient fell to 3.4).
 scale:
   name: small
   pucks_cells: 2
@@ -26,7 +28,7 @@ collect:
     buffer_size: 10000
     second_stride: 1
     conv_layers: [[16, 8, 4], [32, 3, 1], [32, 3, 1], [32, 1, 1], [2, 1, 1]]
-    explore_succeed_prob: 1.0
+    explore_succeed_prob: 0.5
 transfer:
   steps: 20000
   exploration_steps: 10000

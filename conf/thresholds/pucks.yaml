@@ -5,7 +5,9 @@ ta: 100
 tc: 0.9
 max_blocks: ${env.max_blocks}
 max_iterations: 20
-ta_counts: all
+# Only next states whose key is certain count toward T_a: the DRN's small action regions peak
+# below T_c now and then, and such keys pass T_a as phantom splits (docs/abstraction.md).
+ta_counts: certain
 certain_below: 0.5
 # split: "exact" is the paper's split (deterministic dynamics); "test" splits a block only where a
 # G-test at level alpha says its pairs' (reward, next block) distributions differ (stochastic dynamics).

@@ -584,20 +584,33 @@ def test_the_pairs_of_one_target_share_its_baseline_trials() -> None:
         assert len({_transfer_key(pair, method) for pair in into_stack3}) == 3
 
 
-def test_float32_dqns_keep_the_cache_keys_they_had_before_the_precision_setting() -> None:
-    """``collect.dqn.precision`` came later: a float32 DQN's keys are the ones computed before it
-    existed (commit 0656631), so its datasets and trials stay valid; bfloat16 gets its own."""
+def test_cache_keys_are_pinned_and_precision_gets_its_own() -> None:
+    """The keys of a float32 source and trial, pinned where they last changed on purpose (pucks
+    datasets keep their layouts; T_a counts certain keys; options plan per state and block;
+    collection-only DQN settings left out of the trials' keys): an edit that moves them by
+    accident fails here. ``collect.dqn.precision=bfloat16`` gets keys of its own."""
     assert _stage_keys("options") == (
-        "collect-4b6afb140bc42a86",
-        "partition-dd2c4de3a0b51471",
-        "transfer-6bcdb67ddce436af",
+        "collect-82883cc215d96167",
+        "partition-92c17654f8526875",
+        "transfer-2c30645345adf378",
     )
-    assert _transfer_key("stack2_to_stack3", "baseline") == "transfer-5800d55f450be8d3"
+    assert _transfer_key("stack2_to_stack3", "baseline") == "transfer-c699c9ff7840d400"
     mixed = _stage_keys("options", "collect.dqn.precision=bfloat16")
     assert all(new != old for new, old in zip(mixed, _stage_keys("options")))
     assert (
-        _transfer_key("stack2_to_stack3", "baseline", "collect.dqn.precision=bfloat16") != "transfer-5800d55f450be8d3"
+        _transfer_key("stack2_to_stack3", "baseline", "collect.dqn.precision=bfloat16") != "transfer-c699c9ff7840d400"
     )
+
+
+def test_collection_only_dqn_settings_do_not_reach_the_trials() -> None:
+    """A target's DQN explores uniformly and is never evaluated greedily: how a source was
+    collected changes its dataset (and so its options' and share-weights' trials through the
+    collect key), never a baseline."""
+    other = ("collect.dqn.explore_succeed_prob=1.0", "collect.dqn.eval_episodes=7")
+    assert _transfer_key("stack2_to_stack3", "baseline", *other) == _transfer_key("stack2_to_stack3", "baseline")
+    collected, _, options = _stage_keys("options")
+    collected_other, _, options_other = _stage_keys("options", *other)
+    assert collected != collected_other and options != options_other
 
 
 def test_the_drn_budget_of_an_env_reaches_only_the_partition_key() -> None:

@@ -29,10 +29,15 @@ def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str
         for name in ("name", "source"):
             settings.pop(name)
         # The target task's DQN: the collection's settings with the transfer budget.
-        dqn = dqn_dict(dqn_config(cfg, cfg.transfer.steps))
+        dqn = _transfer_dqn(dqn_dict(dqn_config(cfg, cfg.transfer.steps)))
         return stage_key("transfer", {"transfer": settings, "dqn": dqn, "seed": cfg.seed, "device": cfg.device})
-    # The collection's DQN settings, as these keys always held them (finished trials stay valid).
-    spec = {"transfer": settings, "dqn": dqn_dict(cfg.collect.dqn), "seed": cfg.seed, "device": cfg.device}
+    # The collection's DQN settings, less those of the collection alone (the source's own key has them).
+    spec = {
+        "transfer": settings,
+        "dqn": _transfer_dqn(dqn_dict(cfg.collect.dqn)),
+        "seed": cfg.seed,
+        "device": cfg.device,
+    }
     assert collected_key is not None  # share-weights and options read the source's collection
     if cfg.transfer.method == "share_weights":
         return stage_key("transfer", spec, {"collect": collected_key})
@@ -41,6 +46,15 @@ def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str
         spec["quotient"] = cfg.plan.quotient
     assert partitioned_key is not None  # options read its partition
     return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
+
+
+# DQN settings that only the collection uses (guided exploration, the greedy evaluation): a
+# target's DQN explores uniformly and is not evaluated greedily, so its trials do not depend on them.
+COLLECTION_ONLY = ("explore_succeed_prob", "eval_episodes")
+
+
+def _transfer_dqn(settings: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in settings.items() if k not in COLLECTION_ONLY}
 
 
 def transfer_stage(
