@@ -17,7 +17,7 @@ from urllib.parse import urlparse
 import gymnasium as gym
 from omegaconf import DictConfig
 
-from opi_runner.pipeline import schema
+from opi_runner.pipeline import schema, sqlite_store
 from opi_runner.pipeline.schema import ConfigError, RunConfig
 from opi_runner.project import project_root
 
@@ -57,8 +57,8 @@ def _writable_dir(key: str, value: str, path: Path) -> None:
 
 
 def _writable_store(key: str, value: str, path: Path) -> None:
-    """An existing sqlite file opens for reading and writing (nothing is written), else its
-    directory is writable (MLflow creates the file)."""
+    """An existing sqlite file opens for reading and writing (nothing is written) and its pages
+    are sound, else its directory is writable (the store is created there)."""
     if path.is_dir():
         raise ConfigError(f"{key}={value!r}: {path} is a directory; name an sqlite file, e.g. {path}/mlflow.db")
     if not path.exists():
@@ -74,6 +74,7 @@ def _writable_store(key: str, value: str, path: Path) -> None:
         ) from None
     if header and header != _SQLITE_HEADER:
         raise ConfigError(f"{key}={value!r}: {path} is not an sqlite database; name a new or an MLflow sqlite file")
+    sqlite_store.check_pages(path, key)
 
 
 def check_tracking(t: schema.TrackingConfig) -> None:

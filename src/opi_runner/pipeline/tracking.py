@@ -3,7 +3,8 @@
 The store is a local sqlite file (MLflow 3 refuses ``file:`` stores by default) with artifacts
 in ``mlruns/`` beside it. The store and the parent run are created once, in the process
 that launches the sweep, before any job starts: parallel jobs then only insert rows, which
-sqlite serialises, instead of racing on the schema migration.
+sqlite serialises, instead of racing on the schema migration. A sqlite store is made whole
+or not at all, and checked on first contact (:mod:`opi_runner.pipeline.sqlite_store`).
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-# The jobs' and the reports' one way to reach a store (reports may not import the pipeline).
-from opi_runner.reports.store import open_client
+from opi_runner.pipeline import sqlite_store
+from opi_runner.reports import store as _store
 
 PARENT_RUN_FILE = "mlflow_parent_run_id"
 CONFIG_HASH_TAG = "opi.config_hash"
@@ -49,6 +50,16 @@ def _retry(fn, *args, **kwargs):
                 raise
             time.sleep(0.2 * (attempt + 1))
     raise AssertionError("unreachable")
+
+
+def open_client(uri: str):
+    """An ``MlflowClient`` for ``uri``; a sqlite store is first made whole and checked
+    (:func:`sqlite_store.ensure`: created atomically, a half-made one rebuilt, a damaged one
+    refused), then reached the way the reports reach it (:func:`reports.store.open_client`)."""
+    database = sqlite_store.database_path(uri)
+    if database is not None:
+        sqlite_store.ensure(database)
+    return _store.open_client(uri)
 
 
 def artifacts_beside(uri: str) -> str:
