@@ -96,6 +96,13 @@ CASES = [
     (["classifier.drn.learning_rate=-1"], "classifier.drn.learning_rate=-1.0"),
     (["classifier.projection_batch_size=0"], "classifier.projection_batch_size=0"),
     (["tracking.experiment="], "tracking.experiment='' is not allowed"),
+    # the experiment names a directory under the artifact root: never a path out of it (issue 32)
+    (
+        ["tracking.experiment=../../etc"],
+        "tracking.experiment='../../etc' is not allowed; it must be a name, not a path",
+    ),
+    (["tracking.experiment=/tmp/x"], "tracking.experiment='/tmp/x' is not allowed; it must be a name, not a path"),
+    (["tracking.experiment=.."], "tracking.experiment='..' is not allowed"),
     (["transfer.method=bogus"], "transfer.method='bogus' is not allowed; it must be one of none, options"),
     # the world: store, cache, device
     (["tracking.uri=garbage://x"], "garbage:// is not an MLflow tracking store; use sqlite:////"),
@@ -104,6 +111,10 @@ CASES = [
     (["tracking.uri=sqlite:////proc/version"], "/proc/version is not an sqlite database"),
     (["tracking.uri=sqlite:///{tmp}/afile/mlflow.db"], "afile is a file, not a directory"),
     (["tracking.uri=sqlite:///{tmp}"], "is a directory; name an sqlite file"),
+    (
+        ["tracking.uri=sqlite:///{tmp}/no_such_dir/x.db"],
+        "tracking.uri='sqlite:///{tmp}/no_such_dir/x.db': the directory {tmp}/no_such_dir does not exist; create it",
+    ),
     (["tracking.artifact_root=/proc/nope/mlruns"], "tracking.artifact_root='/proc/nope/mlruns': cannot write"),
     (["cache_dir=/proc/nope/cache"], "cache_dir='/proc/nope/cache': cannot write in /proc"),
     (["cache_dir={tmp}/afile"], "afile is a file, not a directory"),
@@ -125,6 +136,26 @@ CASES = [
     (["env=gym", "env.id=NoSuchEnv-v0"], "env.id='NoSuchEnv-v0' is not a registered Gymnasium id"),
     (["env=pucks_stack2", "env.kwargs.num_pucks=40"], "env.kwargs.num_pucks"),
     (["env=gym", "env.kwargs.nope=1"], "env.kwargs"),
+    # what Gymnasium refuses, by any exception: the key, and what the env has or takes (issue 32)
+    (
+        ["env=frozen_lake", "env.kwargs.map_name=9x9"],
+        "env.kwargs.map_name='9x9' is not allowed: FrozenLake-v1 has no '9x9'; it has 4x4, 8x8; "
+        "or draw the map with +env.kwargs.desc=",
+    ),
+    (
+        ["env=frozen_lake", "+env.kwargs.nope=1"],
+        "env.kwargs.nope=1 is not allowed: FrozenLake-v1 has no setting nope; it takes render_mode=None, desc=None, "
+        "map_name='4x4'",
+    ),
+    (["env=frozen_lake", "+env.kwargs.desc=5"], "is not allowed: ValueError: not enough values to unpack"),
+    (
+        ["env=pucks_stack2", "env.kwargs.task=bogus"],
+        "env.kwargs.task='bogus' is not allowed: task must be one of ('stack', 'two_stacks', 'component', 'stairs')",
+    ),
+    (
+        ["stages=[transfer]"],
+        "stages=[transfer] with transfer.method=none (transfer=none) does nothing; pick a transfer",
+    ),
     (["scale=smoke", "stages=[partition]"], "add collect to stages"),
     (["scale=smoke", "stages=[plan]"], "add collect to stages"),
     # options read the source's partition: with stages=[transfer] it must be cached
@@ -195,8 +226,10 @@ def test_a_dataset_without_reward_is_a_clean_error_after_collection(tmp_path: Pa
 
 # ----------------------------------------------------------------------------- the real CLI
 def run_py(tmp: Path, *overrides: str) -> subprocess.CompletedProcess:
+    flags = [o for o in overrides if o.startswith("-")]  # argparse wants the overrides together
+    overrides = tuple(o for o in overrides if not o.startswith("-"))
     return subprocess.run(
-        [sys.executable, str(ROOT / "run.py"), *_base(tmp), f"hydra.run.dir={tmp}/outputs", *overrides],
+        [sys.executable, str(ROOT / "run.py"), *flags, *_base(tmp), f"hydra.run.dir={tmp}/outputs", *overrides],
         cwd=tmp,
         capture_output=True,
         text=True,
@@ -223,6 +256,48 @@ def test_run_py_exits_2_with_one_error_line(tmp_path: Path, overrides: list[str]
     assert proc.stderr.startswith("error: ") and expected in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expected"),
+    [
+        (["tracking.experiment=../../etc"], "tracking.experiment='../../etc' is not allowed"),
+        (["tracking.uri=sqlite:///{tmp}/no_such_dir/x.db"], "the directory {tmp}/no_such_dir does not exist"),
+    ],
+    ids=["experiment", "store-dir"],
+)
+@pytest.mark.parametrize("multirun", [False, True], ids=["run", "sweep"])
+def test_where_a_run_logs_is_refused_before_anything_is_written(
+    tmp_path: Path, overrides: list[str], expected: str, multirun: bool
+) -> None:
+    """A path-like experiment name wrote artifacts two levels above the store, a store in a
+    missing directory made it (issue 32). A single run and a sweep alike refuse, write nothing."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    args = [o.format(tmp=work) for o in overrides] + [f"hydra.sweep.dir={work}/multirun"]
+    if multirun:
+        args = ["-m", *args, "seed=0,1"]
+    proc = run_py(work, *args)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("error: ") and expected.format(tmp=work) in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b"], "something was written"
+
+
+def test_run_py_outside_the_environment_says_which_python_to_use(tmp_path: Path) -> None:
+    """The design card's `python run.py` with a Python that has no Hydra (here: the project's
+    own, without its site-packages) gets one line naming the fixes, not ModuleNotFoundError."""
+    proc = subprocess.run(
+        [sys.executable, "-I", "-S", str(ROOT / "run.py"), "seed=1"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"error: {sys.executable} has no module 'hydra'; run.py needs the project's environment")
+    assert "/bin/activate, or run " in line and "python " in line
 
 
 def test_a_read_only_store_is_refused_at_once(tmp_path: Path) -> None:

@@ -58,10 +58,17 @@ def _writable_dir(key: str, value: str, path: Path) -> None:
 
 def _writable_store(key: str, value: str, path: Path) -> None:
     """An existing sqlite file opens for reading and writing (nothing is written) and its pages
-    are sound, else its directory is writable (the store is created there)."""
+    are sound, else its directory exists and is writable (the store is created there: a
+    directory that does not exist is more likely a typo than a wish to make it)."""
     if path.is_dir():
         raise ConfigError(f"{key}={value!r}: {path} is a directory; name an sqlite file, e.g. {path}/mlflow.db")
     if not path.exists():
+        if not path.parent.exists():
+            _writable_dir(key, value, path.parent)  # a file on the way is the clearer error
+            raise ConfigError(
+                f"{key}={value!r}: the directory {path.parent} does not exist; create it (mkdir -p {path.parent}) "
+                "or name a store in an existing directory"
+            )
         _writable_dir(key, value, path.parent)
         return
     try:
@@ -139,6 +146,12 @@ def preflight(cfg: RunConfig) -> list[str]:
     _writable_dir("cache_dir", cfg.cache_dir, Path(cfg.cache_dir))
     check_device(cfg.device)
     check_env(cfg.env)
+    if set(cfg.stages) == {"transfer"} and cfg.transfer.method == "none":
+        raise ConfigError(
+            f"stages=[transfer] with transfer.method=none (transfer={cfg.transfer.name}) does nothing; pick a "
+            f"transfer, e.g. env=pucks_stack2 transfer=stack2_to_stack3 (pairs: {', '.join(transfer_pairs())}), "
+            "or add collect, partition, plan to stages"
+        )
     if cfg.transfer.method != "none" and "transfer" in cfg.stages:
         if cfg.transfer.target_env is None:
             raise ConfigError(

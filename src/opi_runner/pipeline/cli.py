@@ -123,8 +123,12 @@ def check_argv(argv: Sequence[str]) -> None:
     if hint:
         print(hint, file=sys.stderr)
         raise SystemExit(2)
+    from opi_runner.pipeline.checks import check_tracking
+
     try:
-        check_overrides(argv)
+        for cfg in check_overrides(argv):
+            if cfg.tracking.enabled:  # where it logs, before Hydra makes its output directory
+                check_tracking(cfg.tracking)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

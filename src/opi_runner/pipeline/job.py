@@ -13,8 +13,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from opi_runner.pipeline import sweep, tracking
 from opi_runner.pipeline.cache import StageCache
-from opi_runner.pipeline.checks import ERROR_TAG, WARNING_TAG, load_config, preflight, result_warnings
-from opi_runner.pipeline.schema import ConfigError, RunConfig
+from opi_runner.pipeline.checks import ERROR_TAG, WARNING_TAG, check_tracking, load_config, preflight, result_warnings
+from opi_runner.pipeline.schema import ConfigError, RunConfig, load_tracking
 from opi_runner.project import project_root
 
 log = logging.getLogger("opi_runner")
@@ -162,6 +162,7 @@ def _record_failed(cfg: DictConfig, runtime: dict[str, Any], error: str) -> None
         t = cfg.tracking
         if not t.enabled:
             return
+        check_tracking(load_tracking(t))  # a bad store or experiment name is the error itself
         experiment_id = tracking.setup_experiment(str(t.uri), str(t.artifact_root), str(t.experiment))
         tags = {tracking.CONFIG_HASH_TAG: tracking.config_hash(_identity(cfg))}
         tracking.record_failed_run(str(t.uri), experiment_id, runtime["name"], tags, _parent_run(runtime), error)

@@ -21,6 +21,15 @@ if TYPE_CHECKING:
     from opi_runner.envs.exact_model import ExactModel
 
 
+# ----------------------------------------------------------------------------- env settings
+# (Gymnasium id, kwarg) -> another way to give a setting the env refused, which its own error
+# does not say (stages.common.env_error adds it to the refusal).
+ENV_KWARG_HINTS: dict[tuple[str, str], str] = {
+    ("FrozenLake-v1", "map_name"): "or draw the map with +env.kwargs.desc=[SFFF,FHFH,FFFH,HFFG] (S start, F frozen, "
+    "H hole, G goal)",
+}
+
+
 # ----------------------------------------------------------------------------- exact models
 # Gymnasium id -> builder of the enumerated (deterministic or stochastic) model from the unwrapped env (None:
 # this configuration has none). Unlisted envs with a toy-text ``P`` table get one from it.

@@ -193,6 +193,13 @@ class TrackingConfig:
         # uri and artifact_root are checked against the filesystem by checks.preflight.
         if not self.experiment.strip():
             raise ValueError("experiment must be a non-empty MLflow experiment name, got ''")
+        # The name is a directory under artifact_root: `../../etc` or `/abs` would put the
+        # artifacts outside it.
+        if set(self.experiment) & set("/\\\0") or self.experiment.strip() in (".", ".."):
+            raise ValueError(
+                "experiment must be a name, not a path (no '/', '\\', '.' or '..'; it names the directory "
+                f"<tracking.artifact_root>/<experiment>), e.g. table1-smoke, got {self.experiment!r}"
+            )
 
 
 @dataclass
@@ -333,6 +340,19 @@ def _setting_error(node: DictConfig, error: ValueError, prefix: str = "") -> Con
     if got and got != repr(value):  # the offending element of a list
         rest += f" (got {got})"
     return ConfigError(f"{prefix}{name}={value!r} {rest}")
+
+
+def load_tracking(node: DictConfig) -> TrackingConfig:
+    """The typed ``tracking`` settings alone: a sweep checks where it logs before its points.
+
+    :raises ConfigError: naming the full key and what is allowed.
+    """
+    try:
+        obj = OmegaConf.to_object(node)
+    except ValueError as error:
+        raise _setting_error(node, error, "tracking.") from None
+    assert isinstance(obj, TrackingConfig)
+    return obj
 
 
 def load(cfg: DictConfig) -> RunConfig:

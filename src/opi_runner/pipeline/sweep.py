@@ -283,8 +283,9 @@ class OpiSweeper(Sweeper):
         from hydra.core.hydra_config import HydraConfig
 
         from opi_runner.pipeline import tracking
+        from opi_runner.pipeline.checks import check_tracking
         from opi_runner.pipeline.job import load_config
-        from opi_runner.pipeline.schema import ConfigError
+        from opi_runner.pipeline.schema import ConfigError, load_tracking
 
         assert self.hydra_context is not None and self.config is not None
         point = GridPoint(list(overrides), name)
@@ -300,6 +301,11 @@ class OpiSweeper(Sweeper):
         t = cfg.tracking
         if t.enabled:
             point.uri, point.artifact_root, point.experiment = str(t.uri), str(t.artifact_root), str(t.experiment)
+            # Where the point logs must hold before anything is logged there (its FAILED run too).
+            try:
+                check_tracking(load_tracking(t))
+            except ConfigError as exc:
+                _refuse(str(exc))
         point.resume, point.cache_dir = bool(cfg.resume), str(cfg.cache_dir)
         try:
             load_config(cfg)

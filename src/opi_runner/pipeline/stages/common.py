@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import re
+import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,15 +26,85 @@ def make_env(env_cfg: EnvConfig, **extra: Any) -> gym.Env:
     return gym.make(env_cfg.id, **{**dict(env_cfg.kwargs), **extra})
 
 
-def _key_for_env_error(env_cfg: EnvConfig, message: str) -> str:
-    """The config key an env's ValueError is about (the env names the parameter)."""
+def _env_creator(env_id: str) -> Any:
+    """The class or function ``gym.make`` calls for ``env_id`` (None if it cannot be loaded)."""
+    from gymnasium.envs.registration import load_env_creator
+
+    entry = gym.spec(env_id).entry_point
+    try:
+        return load_env_creator(entry) if isinstance(entry, str) else entry
+    except Exception:  # noqa: BLE001 - a broken entry point: gym.make said what it is
+        return None
+
+
+def _settings(creator: Any) -> list[str]:
+    """The keyword arguments an env creator takes, with their defaults."""
+    try:
+        params = inspect.signature(creator).parameters.values()
+    except (TypeError, ValueError):
+        return []
+    named = [p for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self"]
+    return [p.name if p.default is p.empty else f"{p.name}={p.default!r}" for p in named]
+
+
+def _table_keys(creator: Any, value: Any) -> list[str]:
+    """The keys of the module-level table of the env's module that ``value`` was looked up in
+    (FrozenLake's ``MAPS``): what a KeyError's value could have been."""
+    module = sys.modules.get(getattr(creator, "__module__", ""))
+    for name, table in vars(module or object()).items():
+        if name.isupper() and isinstance(table, Mapping) and table and value not in table:
+            if all(isinstance(k, type(value)) for k in table):
+                return [str(k) for k in table]
+    return []
+
+
+def _bad_kwarg(env_cfg: EnvConfig, exc: Exception, message: str) -> tuple[str, Any] | None:
+    """The setting an env's error (``message``: its first line, without the kwargs Gymnasium
+    appends) is about: the one it names, else the one whose value it could not look up
+    (``KeyError: '9x9'``)."""
+    unexpected = re.search(r"unexpected keyword argument '(\w+)'", message)
+    if unexpected and unexpected[1] in env_cfg.kwargs:
+        return f"env.kwargs.{unexpected[1]}", env_cfg.kwargs[unexpected[1]]
     for name in ("goal_position", "goal_height"):
         if getattr(env_cfg, name) is not None and re.search(rf"\b{name}\b", message):
-            return f"env.{name}"
-    for name in env_cfg.kwargs:
+            return f"env.{name}", getattr(env_cfg, name)
+    for name, value in env_cfg.kwargs.items():
         if re.search(rf"\b{re.escape(str(name))}\b", message):
-            return f"env.kwargs.{name}"
-    return "env"
+            return f"env.kwargs.{name}", value
+    if isinstance(exc, KeyError) and exc.args:
+        for name, value in env_cfg.kwargs.items():
+            if value == exc.args[0]:
+                return f"env.kwargs.{name}", value
+    return None
+
+
+def env_error(env_cfg: EnvConfig, exc: Exception, key: str = "env") -> ConfigError:
+    """Gymnasium's refusal to build the env (any exception from ``gym.make``) as one line naming
+    the setting and what is allowed: the values of the table it looked in, or the settings the
+    env takes, and :data:`registry.ENV_KWARG_HINTS`' other way to give it."""
+    from opi_runner.pipeline.registry import ENV_KWARG_HINTS
+
+    creator = _env_creator(env_cfg.id)
+    settings = ", ".join(_settings(creator)) if creator is not None else ""
+    takes = f"; {env_cfg.id} takes {settings}" if settings else ""
+    detail = (str(exc).strip().splitlines() or [""])[0].split(" was raised from the environment creator")[0]
+    found = _bad_kwarg(env_cfg, exc, detail)
+    if found is None:
+        return ConfigError(
+            f"{key}.kwargs={dict(env_cfg.kwargs)!r} is not allowed: {type(exc).__name__}: {detail}{takes}"
+        )
+    name, value = found
+    choices = _table_keys(creator, value) if isinstance(exc, KeyError) else []
+    if choices:
+        what = f"{env_cfg.id} has no {value!r}; it has {', '.join(choices)}"
+    elif isinstance(exc, TypeError) and "unexpected keyword" in detail:
+        what = f"{env_cfg.id} has no setting {name.rsplit('.', 1)[-1]}{takes.replace(f'; {env_cfg.id}', '; it')}"
+    else:
+        what = f"{detail}{takes}"
+    hint = ENV_KWARG_HINTS.get((env_cfg.id, name.rsplit(".", 1)[-1]))
+    return ConfigError(
+        f"{name.replace('env', key, 1)}={value!r} is not allowed: {what}" + (f"; {hint}" if hint else "")
+    )
 
 
 def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
@@ -47,10 +120,8 @@ def check_env(env_cfg: EnvConfig, key: str = "env") -> None:
         )
     try:
         env = make_env(env_cfg)
-    except ValueError as exc:
-        raise ConfigError(f"{_key_for_env_error(env_cfg, str(exc)).replace('env', key, 1)}: {exc}") from None
-    except TypeError as exc:
-        raise ConfigError(f"{key}.kwargs: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - an env may refuse a setting with any exception
+        raise env_error(env_cfg, exc, key) from None
     try:
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ConfigError(
