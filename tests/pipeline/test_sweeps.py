@@ -159,6 +159,10 @@ def test_rerun_of_a_finished_grid_submits_nothing_and_lists_every_point(runner) 
         line = next(x for x in first.stdout.splitlines() if x.startswith(name + " "))
         assert "FINISHED" in line and kid.info.run_id[:8] in line
         assert line in (runner.tmp / "multirun" / "run.log").read_text()
+        # Before the table, one line per job (not its metric block).
+        job = next(x for x in first.stdout.splitlines() if f"job {name}: " in x)
+        assert f"job {name}: FINISHED num_blocks=" in job and f"(run {kid.info.run_id[:8]})" in job
+    assert "partition/num_blocks" not in first.stdout + first.stderr
     assert parent.data.metrics["sweep/finished"] == 4
 
     # The same grid with the cache elsewhere: the same jobs, so nothing is submitted, and the
@@ -196,8 +200,8 @@ def test_bad_values_become_failed_children_that_never_ran(runner) -> None:
     (parent,) = parents(runner.runs())
     assert parent.info.status == "FAILED"
     kids = {k.info.run_name: k for k in children(runner.runs())}
-    assert kids["classifier=decision_tree tc=0.0"].info.status == "FINISHED"
-    for name in ("classifier=drn tc=0.0", "classifier=decision_tree tc=1.5", "classifier=drn tc=1.5"):
+    assert kids["decision_tree tc=0.0"].info.status == "FINISHED"
+    for name in ("drn tc=0.0", "decision_tree tc=1.5", "drn tc=1.5"):
         kid = kids[name]
         assert kid.info.status == "FAILED" and kid.data.tags["opi.error"].startswith("error: ")
         assert not kid.data.metrics  # nothing ran

@@ -10,7 +10,8 @@ before any job is submitted, whatever the launcher (basic, joblib, submitit, ray
 3. looks each config hash up in the store; a point that already FINISHED is not submitted and
    is listed in the parent's summary with the earlier run (a rerun of a finished grid submits
    nothing);
-4. names each child from the swept values only (``ta=0 tc=0.9``) and hands the name and the
+4. names each child from the swept values only (``ta=0 tc=0.9``, ``stack2>stack3 options s0``:
+   :func:`child_names`) and hands the name and the
    parent's id to the job through ``hydra.job.env_set`` (every launcher applies it in the job);
 5. on SIGTERM/SIGINT ends the jobs' processes, marks what was left RUNNING and the parent
    KILLED;
@@ -94,6 +95,88 @@ def run_name(overrides: Sequence[str], varying: Sequence[str] | None = None) -> 
     return " ".join(f"{n}={_short_value(v)}" for n, (_, v) in zip(names, pairs)) or "default"
 
 
+#: Long words of this project's keys and option values, shortened in child run names.
+SHORT_WORDS = (
+    ("_to_", ">"),
+    ("share_weights", "share"),
+    ("two_stacks", "2stacks"),
+    ("component", "comp"),
+    ("goal_", ""),
+)
+#: What MLflow's runs table shows of a name before it cuts it off.
+NAME_WIDTH = 24
+
+
+def _is_number(value: str) -> bool:
+    if value.lower() in ("true", "false", "null", "none", ""):
+        return True
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _shared_prefix(values: set[str]) -> str:
+    """The leading ``word_`` parts every value shares (``pucks_`` of ``pucks_stack2``, ``pucks_stairs3``)."""
+    if len(values) < 2:
+        return ""
+    words = [v.split("_") for v in values]
+    shared = []
+    for parts in zip(*(w[:-1] for w in words)):
+        if len(set(parts)) > 1:
+            break
+        shared.append(parts[0])
+    return "".join(f"{w}_" for w in shared)
+
+
+def _shorten(word: str) -> str:
+    for long, short in SHORT_WORDS:
+        word = word.replace(long, short)
+    return word
+
+
+def child_names(grid: Sequence[Sequence[str]]) -> list[str]:
+    """Names of a grid's child runs: what differs between them, short enough for MLflow's runs
+    table (~:data:`NAME_WIDTH` characters): ``stack2>stack3 options s0``, ``ta=10 tc=0.9``.
+
+    A seed reads ``s0``; a number ``leaf=value``; a word (a config option, a method) stands
+    alone, without the ``word_`` prefix all its values share and with :data:`SHORT_WORDS`
+    (``leaf=word`` where another key takes the same word). Should two points get one name,
+    the keys are spelled out in full (:func:`run_name`).
+    """
+    varying = varying_keys(grid)
+    values: dict[str, set[str]] = {k: set() for k in varying}
+    for job in grid:
+        for key, value in map(split_override, job):
+            if key in values:
+                values[key].add(value)
+    leaves = [k.rsplit(".", 1)[-1] for k in varying]
+    label = {k: _shorten(leaf) if leaves.count(leaf) == 1 else k for k, leaf in zip(varying, leaves)}
+
+    def word(key: str, value: str) -> str:
+        return _shorten(_short_value(value).removeprefix(_shared_prefix(values[key])))
+
+    # A word that two keys can take would not say which key took it: those keep their key.
+    words = {k: {word(k, v) for v in vs if not _is_number(v)} for k, vs in values.items()}
+    shared = {k for k in varying for other in varying if other != k and words[k] & words[other]}
+
+    def token(key: str, value: str) -> str:
+        if label[key] == "seed":
+            return f"s{value}"
+        if _is_number(value) or key in shared:
+            return f"{label[key]}={word(key, value) if key in shared else value}"
+        return word(key, value)
+
+    names = []
+    for job in grid:
+        pairs = dict(map(split_override, job))
+        names.append(" ".join(token(k, pairs[k]) for k in varying if k in pairs) or "default")
+    if len(set(names)) < len(names):
+        return [run_name(job, varying) for job in grid]
+    return names
+
+
 def _quote(value: str) -> str:
     """A Hydra override value quoted so spaces, commas and ``=`` stay one string."""
     return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
@@ -164,6 +247,13 @@ def summary_rows(points: Sequence[GridPoint]) -> list[dict[str, str]]:
         row["error"] = p.error or ""
         rows.append(row)
     return rows
+
+
+def job_line(name: str, status: str, metrics: dict[str, float], run_id: str | None) -> str:
+    """A job's one line in a sweep's log: ``job ta=0 tc=0.9: FINISHED num_blocks=15 ari=1 plan
+    reward=99.14 (run c6678039)``; its full numbers are in the run and the summary table."""
+    numbers = " ".join(f"{head}={_fmt(metrics[key])}" for head, key in HEADLINE if key in metrics)
+    return f"job {name}: {status} {numbers}".rstrip() + (f" (run {run_id[:8]})" if run_id else "")
 
 
 def summary_text(points: Sequence[GridPoint]) -> str:
@@ -254,7 +344,7 @@ class OpiSweeper(Sweeper):
             _refuse(compose_error(params, exc))
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         varying = varying_keys(grid)
-        points = [self._check(job, run_name(job, varying)) for job in grid]
+        points = [self._check(job, name) for job, name in zip(grid, child_names(grid))]
         from hydra.core.hydra_config import HydraConfig
 
         HydraConfig.instance().set_config(self.config)  # _check set each point's in turn
