@@ -78,14 +78,14 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
 
     from opi_runner.pipeline.pipeline import run_pipeline
 
-    log.info(
-        "%s: env=%s classifier=%s seed=%s",
-        _label(runtime["name"]),
-        run_cfg.env.name,
-        run_cfg.classifier.name,
-        run_cfg.seed,
-    )
-    if not runtime["multirun"]:  # a sweep does this once, in the launching process
+    if not runtime["multirun"]:  # a sweep does these once, in the launching process
+        log.info(
+            "%s: env=%s classifier=%s seed=%s",
+            _label(runtime["name"]),
+            run_cfg.env.name,
+            run_cfg.classifier.name,
+            run_cfg.seed,
+        )
         StageCache(run_cfg.cache_dir).remove_stale_temp_dirs()
     if not run_cfg.tracking.enabled:
         summary = run_pipeline(run_cfg, tracking.NullTracker(), runtime["output_dir"])
@@ -116,7 +116,7 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
     }
     started = time.time()
     with tracking.mlflow_job_run(t.uri, experiment_id, runtime["name"], tags, parent) as tracker:
-        tracker.log_params(tracking.flatten(identity))
+        tracker.log_params(tracking.used_params(identity))
         tracker.log_text(OmegaConf.to_yaml(cfg, resolve=True), "config/config.yaml")
         tracker.log_text("\n".join(runtime["overrides"]) + "\n", "config/overrides.txt")
         try:
@@ -129,7 +129,10 @@ def run_job(cfg: DictConfig) -> dict[str, float]:
         warnings += result_warnings(run_cfg, summary)
         if warnings:
             tracker.set_tags({WARNING_TAG: "; ".join(warnings)})
-    _report(run_cfg, runtime["name"], summary, t.uri, experiment_id, tracker.run_id)
+    if runtime["multirun"]:  # the sweep ends with the table of every job's numbers
+        log.info("%s", sweep.job_line(runtime["name"], "FINISHED", summary, tracker.run_id))
+    else:
+        _report(run_cfg, runtime["name"], summary, t.uri, experiment_id, tracker.run_id)
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
     return summary

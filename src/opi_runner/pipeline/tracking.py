@@ -109,6 +109,32 @@ def job_identity(resolved: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in resolved.items() if k not in NOT_IDENTITY}
 
 
+def used_params(identity: Mapping[str, Any]) -> dict[str, Any]:
+    """The flattened settings a job uses: what its run logs as params, so that MLflow's compare
+    view opens on what differs (the whole composed config is the run's ``config/config.yaml``).
+
+    The DRN's settings count only with ``classifier=drn``, the DQN's with ``collect=dqn`` or a
+    transfer (its DQNs use them), ``collect.succeed_prob`` with ``collect=mixed``,
+    ``transfer.*`` only when the job transfers, ``online.*`` only with the online stage; an env's
+    per-scale budgets never (the one the scale picks is ``collect.steps``, ``classifier.drn.steps``).
+    """
+    stages = set(identity.get("stages") or ())
+    transfers = "transfer" in stages and identity.get("transfer", {}).get("method", "none") != "none"
+    collector = identity.get("collect", {}).get("name")
+    unused = ["env.collect_steps.", "env.drn_steps."]
+    if identity.get("classifier", {}).get("name") != "drn":
+        unused.append("classifier.drn.")
+    if collector != "dqn" and not transfers:
+        unused.append("collect.dqn.")
+    if collector != "mixed":
+        unused.append("collect.succeed_prob")
+    if not transfers:
+        unused.append("transfer.")
+    if "online" not in stages:
+        unused.append("online.")
+    return {k: v for k, v in flatten(identity).items() if not k.startswith(tuple(unused))}
+
+
 def config_hash(config: Mapping[str, Any]) -> str:
     """Stable hash of a resolved config (what decides whether two jobs are the same job)."""
     blob = json.dumps(config, sort_keys=True, default=str)
