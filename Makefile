@@ -31,7 +31,7 @@ help:
 	@echo "make test-cluster  sweeps on a real one-node SLURM (with accounting) and on Ray; root, apt-get"
 	@echo "make lint      ruff check and ruff format --check only"
 	@echo "make bench     environment, classifier and DQN throughput"
-	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db"
+	@echo "make ui        MLflow UI on http://127.0.0.1:5000 over ./mlflow.db (PORT=5055: another port)"
 	@echo "make reproduce-fig3 SCALE=smoke|small|paper   Figure 3 (blocks world, online OPI) into results/"
 	@echo "make reproduce-fig3 SCALE=... FIG3=wolfe      the same with failures 0.2: split test vs paper's rule"
 	@echo "make reproduce-table1 SCALE=...   Table 1 multiruns, then results/table1.{md,csv,tex}"
@@ -88,8 +88,10 @@ bench: install
 	$(PY) bench/bench_startup.py --baseline 3f828ea
 	time $(PY) run.py -m +experiment=fig3 +sweep=fig3_paper tracking.enabled=false cache_dir=$$(mktemp -d) >/dev/null
 
+# make ui PORT=5055 when 5000 is taken.
+PORT ?= 5000
 ui: install
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port 5000
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --host 127.0.0.1 --port $(PORT)
 
 # The grids are multirun_templates/sweep/<report>_<scale>*.yaml; a rerun skips finished jobs
 # (resume) and reuses cached stages. A failing multirun still writes the report, then fails.

@@ -619,7 +619,7 @@ def online_partition_iteration(
         elif iteration >= config.max_iterations:
             stop_reason, final = "max_iterations", True
         # final: retrain and project once more so classifier and keys match the partition.
-    bar.close()
+    bar.finish()  # at the iterations run: OPI converged before max_iterations
 
     # Keys of the episodes' first states too (an abstract state may only ever be a start).
     starts = np.flatnonzero(store.is_start)

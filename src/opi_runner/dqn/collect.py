@@ -30,6 +30,7 @@ from opi_runner.dqn.config import DQNConfig
 from opi_runner.dqn.policy import FCNDQNPolicy
 from opi_runner.episodes import episode_success
 from opi_runner.experience import TransitionStore
+from opi_runner.progress import LoggedProgress, interactive
 
 # Loss and epsilon series are thinned to about this many points (MLflow logs each one).
 _SERIES_POINTS = 1000
@@ -141,6 +142,29 @@ class _StepFlags(gym.Wrapper):
         info = dict(info)
         info["opi_terminated"], info["opi_truncated"] = bool(terminated), bool(truncated)
         return obs, reward, terminated, truncated, info
+
+
+class ProgressLog(BaseCallback):
+    """``learn``'s progress as log lines (:class:`opi_runner.progress.LoggedProgress`), where no
+    terminal shows SB3's bar: ``transfer: 25% (25000/100000), 12:02 elapsed, ~36:06 left``."""
+
+    def __init__(self, total_steps: int, desc: str) -> None:
+        super().__init__()
+        self.progress = LoggedProgress(total=total_steps, desc=desc)
+
+    def _on_step(self) -> bool:
+        self.progress.update(self.num_timesteps - self.progress.n)
+        return True
+
+
+def progress_callbacks(progress: bool, total_steps: int, desc: str) -> tuple[bool, list[BaseCallback]]:
+    """How ``learn`` shows progress: ``(progress_bar, callbacks)``, SB3's own bar on a terminal,
+    else a :class:`ProgressLog` (nothing unless ``progress``)."""
+    if not progress:
+        return False, []
+    if interactive():
+        return True, []
+    return False, [ProgressLog(total_steps, desc)]
 
 
 class TrainingSeriesRecorder(BaseCallback):
@@ -324,7 +348,7 @@ def collect_with_dqn(
         the action spaces.
     :param last_n: transitions to keep (>= 1); fewer when training made fewer.
     :param device: torch device for the networks.
-    :param progress: show SB3's progress bar.
+    :param progress: show progress: SB3's bar on a terminal, else log lines (:func:`progress_callbacks`).
     :param callback: an extra SB3 callback, called after the recorder at every step.
     :return: ``(store, model, metrics)``. ``metrics`` holds numpy arrays, each series with
         the env steps it belongs to: ``step`` (env steps done when each episode ended) with
@@ -348,13 +372,14 @@ def collect_with_dqn(
         model = make_dqn(vec_env, config, seed=seed, device=device)
     steps = -(-config.total_steps // config.n_envs) * config.n_envs
     recorder = _Recorder(capacity=min(int(last_n), steps), every=max(1, steps // config.n_envs // _SERIES_POINTS))
-    callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
+    bar, shown = progress_callbacks(progress, config.total_steps, "DQN collect")
+    callbacks: list[BaseCallback] = [recorder, *shown] + ([callback] if callback is not None else [])
     start = time.perf_counter()
     model.learn(
         total_timesteps=config.total_steps,
         callback=CallbackList(callbacks),
         log_interval=None,  # type: ignore[arg-type]  (None: SB3 never dumps its logs)
-        progress_bar=progress,
+        progress_bar=bar,
     )
     wall = time.perf_counter() - start
 

@@ -41,7 +41,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from opi_runner.classifiers.base import StateActionClassifier
-from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn
+from opi_runner.dqn.collect import DQNConfig, TrainingSeriesRecorder, make_dqn, progress_callbacks
 from opi_runner.episodes import episode_success
 from opi_runner.quotient import QuotientMDP
 from opi_runner.transfer.config import METHODS, TransferConfig
@@ -469,13 +469,14 @@ def run(
         every=max(1, int(config.steps) // agent.n_envs // _SERIES_POINTS),
         stop_window=(config.window, config.rate) if config.stop_at_target else None,
     )
-    callbacks: list[BaseCallback] = [recorder] + ([callback] if callback is not None else [])
+    bar, shown = progress_callbacks(progress, int(config.steps), f"transfer {config.method}")
+    callbacks: list[BaseCallback] = [recorder, *shown] + ([callback] if callback is not None else [])
     start = time.perf_counter()
     agent.learn(
         total_timesteps=int(config.steps),
         callback=CallbackList(callbacks),
         log_interval=None,  # type: ignore[arg-type]  (None: SB3 never dumps its logs)
-        progress_bar=progress,
+        progress_bar=bar,
     )
     return recorder, time.perf_counter() - start
 
@@ -539,7 +540,7 @@ def train_on_target(
     :func:`build_agent` (see it for the parameters and errors), :func:`run`, :func:`result`.
     Same seed, same result on CPU. The global torch thread setting is left to the caller.
 
-    :param progress: show SB3's progress bar.
+    :param progress: show progress: SB3's bar on a terminal, else log lines.
     :param callback: an extra SB3 callback, called after the episode recorder at every step.
     """
     agent = build_agent(config, source, env_id, env_kwargs, dqn, seed=seed, device=device)

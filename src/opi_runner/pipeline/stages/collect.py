@@ -23,7 +23,6 @@ from opi_runner.pipeline.stages.common import (
     make_env,
     require_cached,
 )
-from opi_runner.progress import interactive as show_progress
 
 
 def collect_key(cfg: RunConfig) -> str:
@@ -69,7 +68,7 @@ def _collect_dqn(cfg: RunConfig, out: Path) -> tuple[Any, dict[str, list[float]]
         seed=cfg.seed,
         last_n=cfg.collect.last_n,
         device=cfg.device,
-        progress=show_progress(),
+        progress=True,
     )
     model.save(out / "dqn.zip")  # share_weights transfer starts from it
     (out / "evaluation.json").write_text(json.dumps({"greedy_success_rate": info["greedy_success_rate"]}))
@@ -83,7 +82,7 @@ def _collect_random(cfg: RunConfig, out: Path) -> tuple[Any, dict[str, list[floa
 
     env = make_env(cfg.env)
     policy = mixed_policy(env, cfg.collect.succeed_prob) if cfg.collect.name == "mixed" else None
-    full = collect_random(env, cfg.collect.steps, seed=cfg.seed, progress=show_progress(), policy=policy)
+    full = collect_random(env, cfg.collect.steps, seed=cfg.seed, progress=True, policy=policy)
     env.close()
     return full.last(cfg.collect.last_n), episode_series(full.rewards, full.terminated | full.truncated)
 

@@ -15,7 +15,6 @@ from opi_runner.pipeline.cached_classifier import CachedFitClassifier
 from opi_runner.pipeline.registry import CLASSIFIERS, ClassifierFactory, exact_model_for
 from opi_runner.pipeline.schema import ConfigError, RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env, require_cached
-from opi_runner.progress import interactive as show_progress
 
 
 def partition_key(cfg: RunConfig, collected_key: str) -> str:
@@ -74,7 +73,7 @@ def partition_stage(cfg: RunConfig, cache: StageCache, collected: StageResult, a
             make_classifier,
             opi_config(cfg),
             seed=cfg.seed,
-            progress=show_progress(),
+            progress=True,
             diagnose=None if truth is None else key_diagnosis(truth.blocks, truth.next_offered),
             fixed_labels=fixed,
         )

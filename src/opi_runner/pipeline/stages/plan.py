@@ -16,7 +16,6 @@ from opi_runner.pipeline.registry import exact_model_for
 from opi_runner.pipeline.schema import RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env
 from opi_runner.pipeline.stages.partition import load_partition
-from opi_runner.progress import interactive as show_progress
 from opi_runner.spaces_util import obs_stack
 
 
@@ -51,7 +50,7 @@ def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult) -> S
         )
         quotient = policy.quotient
         env = StartRecorder(make_env(cfg.env))
-        evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=show_progress())
+        evaluation = evaluate(env, policy, episodes=cfg.plan.episodes, seed=cfg.seed, progress=True)
         metrics = {
             "plan/mean_episode_reward": float(evaluation.mean_reward),
             "plan/success_rate": float(evaluation.success_rate),

@@ -11,7 +11,6 @@ from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, dqn_dict, env_dict
 from opi_runner.pipeline.stages.partition import load_partition
-from opi_runner.progress import interactive as show_progress
 
 
 def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str | None) -> str:
@@ -71,7 +70,7 @@ def transfer_stage(
             dqn,
             seed=cfg.seed,
             device=cfg.device,
-            progress=show_progress(),
+            progress=True,
         )
         metrics = {f"transfer/{k}": v for k, v in trained.summary().items()}
         (out / "metrics.json").write_text(json.dumps(metrics))
