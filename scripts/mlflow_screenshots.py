@@ -5,9 +5,13 @@ Drives Chromium over the DevTools protocol (aiohttp comes with MLflow): opens ea
 fresh profile, as a new user would, optionally clicks elements (expand a parent run, close the
 assistant panel), then saves a PNG.
 
-    .venv/bin/mlflow ui --backend-store-uri sqlite:///$PWD/mlflow.db --port 5055 &
+    make ui PORT=5055 &
     .venv/bin/python scripts/mlflow_screenshots.py --port 5055 \\
-        'runs.png=#/experiments/1/runs?workflowType=machine_learning' --click '[aria-label="Expand"]'
+        'runs.png=#/experiments/1/runs?workflowType=machine_learning' --click expand
+
+``--click expand`` is :data:`EXPAND`, which expands every parent run of the runs table (in
+MLflow 3.18 the expander is the one, unlabelled, button of a parent's Run Name cell). The
+compare view of some runs is ``'compare.png=#/compare-runs?runs=["ID1","ID2"]&experiments=["1"]'``.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ from pathlib import Path
 import aiohttp
 
 CLOSE_ASSISTANT = "button[aria-label='Close'], button[aria-label='Close assistant']"
+#: Expands every parent run in the runs table (MLflow 3.18: the unlabelled button of its Run Name cell).
+EXPAND = '.ag-cell[col-id*="Run Name"] button'
+#: Names ``--click`` takes for a selector.
+SELECTORS = {"expand": EXPAND}
 
 
 async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: float) -> None:
@@ -44,6 +52,7 @@ async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: fl
         await call("Page.navigate", url=url)
         await asyncio.sleep(settle)
         for selector in clicks:
+            selector = SELECTORS.get(selector, selector)
             if selector.startswith("text="):  # the innermost element showing exactly this text
                 js = (
                     "Array.from(document.querySelectorAll('*')).filter(e => e.children.length === 0 && "
@@ -62,7 +71,10 @@ def main() -> None:
     parser.add_argument("pages", nargs="+", help="OUT.png=#/route (a page of the UI)")
     parser.add_argument("--port", type=int, default=5055, help="the running `mlflow ui`")
     parser.add_argument(
-        "--click", action="append", default=[], help="CSS selector (or text=LABEL) to click before the shot, in order"
+        "--click",
+        action="append",
+        default=[],
+        help="CSS selector, text=LABEL or 'expand' (every parent run) to click before the shot, in order",
     )
     parser.add_argument("--size", default="1600,900")
     parser.add_argument("--settle", type=float, default=12.0, help="seconds for the page to load")

@@ -102,6 +102,7 @@ SHORT_WORDS = (
     ("two_stacks", "2stacks"),
     ("component", "comp"),
     ("goal_", ""),
+    ("table1_pair", "pair"),
 )
 #: What MLflow's runs table shows of a name before it cuts it off.
 NAME_WIDTH = 24
@@ -428,7 +429,7 @@ class OpiSweeper(Sweeper):
                 run = done.get((p.uri, p.experiment_id), {}).get(p.digest) if p.uri else None
                 if p.status == "PENDING" and p.resume and run is not None:
                     p.status, p.run_id, p.metrics = "SKIPPED", run.info.run_id, dict(run.data.metrics)
-            swept = " x ".join(run_name([f"{k}="], None).rstrip("=") for k in varying) or "1 job"
+            swept = " x ".join(_shorten(run_name([f"{k}="], None).rstrip("=")) for k in varying) or "1 job"
             overrides = " ".join(o for o in self.config.hydra.overrides.task if not o.startswith(WHERE))
             tags = {"opi.kind": "sweep", "opi.overrides": overrides, **tracking.git_state(project_root())}
             parent = tracking.create_parent_run(uri, experiment_id, f"sweep {swept}", tags)
