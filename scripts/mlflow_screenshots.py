@@ -35,7 +35,27 @@ EXPAND = '.ag-cell[col-id*="Run Name"] button'
 SELECTORS = {"expand": EXPAND}
 
 
-async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: float) -> None:
+async def _widen_run_names(call, pixels: int) -> None:
+    """Drag the right edge of the runs table's Run Name column ``pixels`` to the right, as a
+    user does once (190 px by default: some 14 characters of a child run's name show)."""
+    # The handle straddles the next header, which is on top of its right half: press where
+    # the handle itself is hit.
+    js = (
+        "(() => { const h = document.querySelector('.ag-header-cell[col-id*=\"Run Name\"] .ag-header-cell-resize');"
+        " const r = h.getBoundingClientRect(); const y = r.y + r.height / 2;"
+        " for (let x = r.x; x < r.right; x++) { if (document.elementFromPoint(x, y) === h) return [x, y]; }"
+        " return [r.x, y]; })()"
+    )
+    x, y = (await call("Runtime.evaluate", expression=js, returnByValue=True))["result"]["value"]
+    await call("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", clickCount=1)
+    for step in range(1, 11):
+        await call("Input.dispatchMouseEvent", type="mouseMoved", x=x + pixels * step / 10, y=y, button="left")
+    await call("Input.dispatchMouseEvent", type="mouseReleased", x=x + pixels, y=y, button="left", clickCount=1)
+    await call("Input.dispatchMouseEvent", type="mouseMoved", x=1, y=1)  # no header tooltip in the shot
+    await asyncio.sleep(1)
+
+
+async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: float, widen: int = 0) -> None:
     async with aiohttp.ClientSession() as session, session.ws_connect(ws_url, max_msg_size=0) as ws:
         ids = iter(range(1, 10_000))
 
@@ -51,6 +71,8 @@ async def _shoot(ws_url: str, url: str, out: Path, clicks: list[str], settle: fl
         await call("Page.enable")
         await call("Page.navigate", url=url)
         await asyncio.sleep(settle)
+        if widen:
+            await _widen_run_names(call, widen)
         for selector in clicks:
             selector = SELECTORS.get(selector, selector)
             if selector.startswith("text="):  # the innermost element showing exactly this text
@@ -77,6 +99,9 @@ def main() -> None:
         help="CSS selector, text=LABEL or 'expand' (every parent run) to click before the shot, in order",
     )
     parser.add_argument("--size", default="1600,900")
+    parser.add_argument(
+        "--widen-names", type=int, default=0, metavar="PX", help="drag the Run Name column PX wider first"
+    )
     parser.add_argument("--settle", type=float, default=12.0, help="seconds for the page to load")
     args = parser.parse_args()
     chromium = shutil.which("chromium") or shutil.which("chromium-browser") or "chromium"
@@ -93,7 +118,9 @@ def main() -> None:
             try:
                 ws_url = asyncio.run(_target(9333))
                 url = f"http://127.0.0.1:{args.port}/{route}"
-                asyncio.run(_shoot(ws_url, url, Path(out), [*args.click, CLOSE_ASSISTANT], args.settle))
+                asyncio.run(
+                    _shoot(ws_url, url, Path(out), [*args.click, CLOSE_ASSISTANT], args.settle, args.widen_names)
+                )
                 print(f"{out}: {url}")
             finally:
                 proc.terminate()
