@@ -258,20 +258,36 @@ def test_run_py_exits_2_with_one_error_line(tmp_path: Path, overrides: list[str]
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "cache").exists()
 
 
+WHERE_CASES = [
+    (["tracking.experiment=../../etc"], "tracking.experiment='../../etc' is not allowed"),
+    (["tracking.uri=sqlite:///{tmp}/no_such_dir/x.db"], "the directory {tmp}/no_such_dir does not exist"),
+]
+JOB_CASES = [
+    (["env=frozen_lake", "env.kwargs.map_name=9x9"], "env.kwargs.map_name='9x9' is not allowed"),
+    (["stages=[transfer]"], "stages=[transfer] with transfer.method=none"),
+]
+
+
 @pytest.mark.parametrize(
-    ("overrides", "expected"),
-    [
-        (["tracking.experiment=../../etc"], "tracking.experiment='../../etc' is not allowed"),
-        (["tracking.uri=sqlite:///{tmp}/no_such_dir/x.db"], "the directory {tmp}/no_such_dir does not exist"),
+    ("overrides", "expected", "multirun"),
+    [(o, e, False) for o, e in WHERE_CASES + JOB_CASES] + [(o, e, True) for o, e in WHERE_CASES],
+    ids=[
+        "run-experiment",
+        "run-store-dir",
+        "run-env-kwarg",
+        "run-nothing-to-do",
+        "sweep-experiment",
+        "sweep-store-dir",
     ],
-    ids=["experiment", "store-dir"],
 )
-@pytest.mark.parametrize("multirun", [False, True], ids=["run", "sweep"])
-def test_where_a_run_logs_is_refused_before_anything_is_written(
+def test_refused_before_anything_is_written(
     tmp_path: Path, overrides: list[str], expected: str, multirun: bool
 ) -> None:
     """A path-like experiment name wrote artifacts two levels above the store, a store in a
-    missing directory made it (issue 32). A single run and a sweep alike refuse, write nothing."""
+    missing directory made it, a bad env kwarg was a traceback, `stages=[transfer]` without a
+    transfer ran and did nothing (issue 32). A single run refuses before Hydra makes its output
+    directory; a sweep refuses where it logs before its parent run (a bad value of a grid point
+    is that point's FAILED run: tests/pipeline/test_sweeps.py)."""
     work = tmp_path / "a" / "b"
     work.mkdir(parents=True)
     args = [o.format(tmp=work) for o in overrides] + [f"hydra.sweep.dir={work}/multirun"]

@@ -123,12 +123,11 @@ def check_argv(argv: Sequence[str]) -> None:
     if hint:
         print(hint, file=sys.stderr)
         raise SystemExit(2)
-    from opi_runner.pipeline.checks import check_tracking
+    from opi_runner.pipeline.checks import preflight
 
     try:
         for cfg in check_overrides(argv):
-            if cfg.tracking.enabled:  # where it logs, before Hydra makes its output directory
-                check_tracking(cfg.tracking)
+            preflight(cfg)  # before Hydra makes its output directory (the job checks again: cheap)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
