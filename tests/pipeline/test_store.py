@@ -121,3 +121,11 @@ def test_a_store_with_damaged_pages_is_refused_before_compute(tmp_path: Path) ->
     assert proc.returncode == 2, proc.stderr[-3000:]
     assert proc.stderr.startswith(f"error: tracking.uri='sqlite:///{database}': the MLflow store is damaged")
     assert "Traceback" not in proc.stderr and not (tmp_path / "cache").exists()
+
+
+def test_a_store_in_a_missing_directory_is_not_made(tmp_path: Path) -> None:
+    """Preflight refuses it (tests/pipeline/test_bad_input.py); a caller without preflight is
+    told too, instead of the directory appearing (it used to, as root: /nonexistent_dir/)."""
+    with pytest.raises(sqlite_store.StoreError, match="the directory .*/nope does not exist"):
+        sqlite_store.ensure(tmp_path / "nope" / "mlflow.db")
+    assert list(tmp_path.iterdir()) == []

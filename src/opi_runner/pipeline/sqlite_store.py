@@ -139,6 +139,8 @@ def ensure(database: Path, key: str = "tracking.uri") -> None:
     """
     if database in _COMPLETE:
         return
+    if not database.parent.is_dir():  # preflight refuses it first; other callers get told too
+        raise StoreError(f"{_setting(key, database)}: the directory {database.parent} does not exist; create it")
     from mlflow.store.db.utils import _get_latest_schema_revision
 
     with first_contact_lock(database):
