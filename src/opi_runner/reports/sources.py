@@ -2,7 +2,7 @@
 
 Reads the finished pucks jobs of one experiment (collect -> partition -> plan at one scale) and
 tabulates, per task and setting (the exploration mix ``collect.dqn.explore_succeed_prob``, the
-T_a count ``thresholds.ta_counts``, T_a, T_c) and seed: the collection (the DQN's greedy success,
+T_a count ``thresholds.ta_counts``, T_a, T_c, the quotient ``plan.quotient``) and seed: the collection (the DQN's greedy success,
 rewarded transitions), OPI's partition (converged, blocks, abstract states, ARI against the
 minimal homomorphism, and from its last iteration's diagnosis the shares of keys that are right,
 miss a block, hold a phantom block or are uncertain) and the quotient's planning reward out of 10.
@@ -34,6 +34,7 @@ SETTINGS = (
     ("thresholds.ta_counts", "T_a counts"),
     ("thresholds.ta", "T_a"),
     ("thresholds.tc", "T_c"),
+    ("plan.quotient", "quotient"),
 )
 
 
@@ -48,9 +49,10 @@ class Source:
     metrics: dict[str, float]
 
     @property
-    def dataset(self) -> tuple[str, int, str]:
-        """What identifies the dataset: the task, the seed and the exploration mix."""
-        return self.env, self.seed, self.setting[0]
+    def dataset(self) -> tuple[str, int, str, str]:
+        """What identifies the dataset and its planner: the task, the seed, the exploration mix
+        and the quotient (a ceiling sits beside the OPI jobs that plan as it does)."""
+        return self.env, self.seed, self.setting[0], self.setting[-1]
 
 
 def sources(runs: Sequence[Run]) -> list[Source]:
@@ -122,8 +124,8 @@ def rows(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
                 s.env,
                 s.setting[0],
                 "(minimal)",
-                "",
-                "",
+                *[""] * (len(SETTINGS) - 3),  # T_a and T_c: no OPI
+                s.setting[-1],
                 str(s.seed),
                 *cells,
                 _number(s.metrics, "plan/mean_episode_reward", 1),
