@@ -20,6 +20,7 @@ def _run(env: str, seed: int, reward: float, converged: float, **extra: str) -> 
         "thresholds.ta": 100,
         "thresholds.tc": 0.9,
         "plan.quotient": "state_block",
+        "classifier.drn.steps": 1000,
     }
     metrics = {"plan/mean_episode_reward": reward, "partition/converged": converged, "partition/ari": 0.5}
     return {"params": params, "metrics": metrics}
@@ -41,9 +42,14 @@ def test_sources_table_summary_and_ceilings(tmp_path: Path) -> None:
     assert sources.main(["--tracking-uri", uri, "--out", str(tmp_path), "--no-archive"]) == 0
     text = (tmp_path / "sources.md").read_text()
     # Summary: 2 seeds of stack3 with certain counting, 1 converged, mean 8.8, the seed-0 ceiling beside.
-    assert "| stack3 | 0.5 | certain | 100 | 0.9 | state_block | 2 | 1 of 2 | 8.8 (8.0-9.6) | 9.8 (1 seeds) |" in text
-    assert "| stack3 | 0.5 | all | 100 | 0.9 | state_block | 1 | 0 of 1 | 3.0 (3.0-3.0) | 9.8 (1 seeds) |" in text
+    assert (
+        "| stack3 | 0.5 | certain | 100 | 0.9 | 1000 | state_block | 2 | 1 of 2 | 8.8 (8.0-9.6) | 9.8 (1 seeds) |"
+        in text
+    )
+    assert (
+        "| stack3 | 0.5 | all | 100 | 0.9 | 1000 | state_block | 1 | 0 of 1 | 3.0 (3.0-3.0) | 9.8 (1 seeds) |" in text
+    )
     rows = (tmp_path / "sources.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # 3 OPI jobs + the lone ceiling; blocks world is not a pucks source
-    assert rows[-1].startswith("stairs3,1.0,(minimal),,,state_block,0") and rows[-1].endswith(",1.0")
+    assert rows[-1].startswith("stairs3,1.0,(minimal),,,1000,state_block,0") and rows[-1].endswith(",1.0")
     assert "blocks_world" not in text

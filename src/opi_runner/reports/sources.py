@@ -2,10 +2,13 @@
 
 Reads the finished pucks jobs of one experiment (collect -> partition -> plan at one scale) and
 tabulates, per task and setting (the exploration mix ``collect.dqn.explore_succeed_prob``, the
-T_a count ``thresholds.ta_counts``, T_a, T_c, the quotient ``plan.quotient``) and seed: the collection (the DQN's greedy success,
+T_a count ``thresholds.ta_counts``, T_a, T_c, the DRN's steps per iteration, the quotient
+``plan.quotient``) and seed: the collection (the DQN's greedy success,
 rewarded transitions), OPI's partition (converged, blocks, abstract states, ARI against the
 minimal homomorphism, and from its last iteration's diagnosis the shares of keys that are right,
-miss a block, hold a phantom block or are uncertain) and the quotient's planning reward out of 10.
+miss a block, hold a phantom block or are uncertain, and the share counted toward T_a: a run that
+stops splitting because nothing counts has stalled, not converged) and the quotient's planning
+reward out of 10.
 Jobs with ``partition_from=minimal`` (the classifier fitted on the minimal homomorphism's labels)
 are the dataset's planning ceiling: they get a column of their own beside the OPI job of the same
 dataset. A summary gives, per task and setting, the seeds converged and the mean planning reward.
@@ -34,6 +37,7 @@ SETTINGS = (
     ("thresholds.ta_counts", "T_a counts"),
     ("thresholds.ta", "T_a"),
     ("thresholds.tc", "T_c"),
+    ("classifier.drn.steps", "DRN steps"),
     ("plan.quotient", "quotient"),
 )
 
@@ -90,6 +94,8 @@ COLUMNS = (
     ("missing", "partition/diag_missing_rate", 2),
     ("phantom", "partition/diag_phantom_rate", 2),
     ("uncertain", "partition/diag_uncertain_share", 2),
+    # A run that "converged" with almost nothing counted toward T_a stalled rather than settled.
+    ("counted", "partition/diag_counted_share", 2),
     ("plan reward", "plan/mean_episode_reward", 1),
 )
 
@@ -124,8 +130,9 @@ def rows(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
                 s.env,
                 s.setting[0],
                 "(minimal)",
-                *[""] * (len(SETTINGS) - 3),  # T_a and T_c: no OPI
-                s.setting[-1],
+                "",  # T_a and T_c: no OPI
+                "",
+                *s.setting[4:],
                 str(s.seed),
                 *cells,
                 _number(s.metrics, "plan/mean_episode_reward", 1),
@@ -184,7 +191,7 @@ def write_outputs(found: Sequence[Source], out: Path, experiment: str) -> None:
         "",
         md_table(sum_header, ["| " + " | ".join(r) + " |" for r in sum_table]),
         "",
-        "Job by job (ARI against the minimal homomorphism; keys right / missing / phantom / uncertain: "
+        "Job by job (ARI against the minimal homomorphism; keys right / missing / phantom / uncertain / counted: "
         "shares of the live next states at OPI's last iteration, `opi/diag_*` per iteration in MLflow):",
         "",
         md_table(header, ["| " + " | ".join(r) + " |" for r in table]),
