@@ -23,7 +23,8 @@ def _run(env: str, seed: int, reward: float, converged: float, **extra: str) -> 
         "classifier.drn.steps": 1000,
     }
     metrics = {"plan/mean_episode_reward": reward, "partition/converged": converged, "partition/ari": 0.5}
-    return {"params": params, "metrics": metrics}
+    history = {"opi/num_blocks": [(0, 2), (1, 4)], "opi/diag_key_accuracy": [(0, 0.96), (1, 0.41)]}
+    return {"params": params, "metrics": metrics, "history": history}
 
 
 def test_sources_table_summary_and_ceilings(tmp_path: Path) -> None:
@@ -53,3 +54,6 @@ def test_sources_table_summary_and_ceilings(tmp_path: Path) -> None:
     assert len(rows) == 1 + 4  # 3 OPI jobs + the lone ceiling; blocks world is not a pucks source
     assert rows[-1].startswith("stairs3,1.0,(minimal),,,1000,state_block,0") and rows[-1].endswith(",1.0")
     assert "blocks_world" not in text
+    # OPI's iterations, per OPI job (not per ceiling): blocks and the diagnosis as it went.
+    assert text.count("#### stack3, seed 0") == 2 and "#### stairs3" not in text
+    assert "| 1 | 4 |  |  | 0.41 |  |  |  |" in text

@@ -42,6 +42,18 @@ SETTINGS = (
 )
 
 
+# Per-iteration series of a job (OPI's trace as step metrics): the report's iteration tables.
+ITERATION_SERIES = (
+    ("blocks", "opi/num_blocks", 0),
+    ("abstract states", "opi/num_state_blocks", 0),
+    ("DRN val. balanced accuracy", "opi/val_balanced_accuracy", 2),
+    ("keys right", "opi/diag_key_accuracy", 2),
+    ("missing", "opi/diag_missing_rate", 2),
+    ("phantom", "opi/diag_phantom_rate", 2),
+    ("uncertain", "opi/diag_uncertain_share", 2),
+)
+
+
 @dataclass(frozen=True)
 class Source:
     """One OPI job (or its ceiling) of the report."""
@@ -51,6 +63,7 @@ class Source:
     setting: tuple[str, ...]
     ceiling: bool
     metrics: dict[str, float]
+    history: dict[str, list[tuple[int, float]]]
 
     @property
     def dataset(self) -> tuple[str, int, str, str]:
@@ -73,6 +86,7 @@ def sources(runs: Sequence[Run]) -> list[Source]:
                 setting=tuple(run.params.get(key, "") for key, _ in SETTINGS),
                 ceiling=run.params.get("partition_from") == "minimal",
                 metrics=run.metrics,
+                history=run.history,
             )
         )
     return sorted(out, key=lambda s: (s.env, s.setting, s.seed, s.ceiling))
@@ -96,6 +110,7 @@ COLUMNS = (
     ("uncertain", "partition/diag_uncertain_share", 2),
     # A run that "converged" with almost nothing counted toward T_a stalled rather than settled.
     ("counted", "partition/diag_counted_share", 2),
+    ("DRN val. bacc", "partition/val_balanced_accuracy", 2),
     ("plan reward", "plan/mean_episode_reward", 1),
 )
 
@@ -174,6 +189,28 @@ def summary(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
     return header, table
 
 
+def iterations(found: Sequence[Source]) -> list[str]:
+    """Markdown: OPI's iterations, one small table per OPI job (the diagnosis as it went)."""
+    lines: list[str] = []
+    for s in found:
+        if s.ceiling or not s.history.get("opi/num_blocks"):
+            continue
+        steps = sorted({step for _, key, _ in ITERATION_SERIES for step, _ in s.history.get(key, [])})
+        by_name = {name: dict(s.history.get(key, [])) for name, key, _ in ITERATION_SERIES}
+        setting = ", ".join(f"{label} {value}" for (_, label), value in zip(SETTINGS, s.setting))
+        lines += [f"#### {s.env}, seed {s.seed} ({setting})", ""]
+        header = ["iteration", *(name for name, _, _ in ITERATION_SERIES)]
+        rows = []
+        for step in steps:
+            cells = []
+            for name, _, digits in ITERATION_SERIES:
+                value = by_name[name].get(step)
+                cells.append("" if value is None else (f"{value:.{digits}f}" if digits else f"{value:.0f}"))
+            rows.append("| " + " | ".join([str(step), *cells]) + " |")
+        lines += [md_table(header, rows), ""]
+    return lines
+
+
 def write_outputs(found: Sequence[Source], out: Path, experiment: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     header, table = rows(found)
@@ -196,6 +233,12 @@ def write_outputs(found: Sequence[Source], out: Path, experiment: str) -> None:
         "",
         md_table(header, ["| " + " | ".join(r) + " |" for r in table]),
         "",
+        "### OPI's iterations",
+        "",
+        "Per job, the partition each iteration's classifier was fitted on (blocks), the abstract states "
+        "its keys made, the DRN's validation balanced accuracy and the diagnosis of its keys:",
+        "",
+        *iterations(found),
     ]
     (out / "sources.md").write_text("\n".join(text))
 
@@ -204,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = report_parser(__doc__)
     args = parser.parse_args(argv)
     experiment = args.experiment or f"sources-{args.scale}"
-    stored = parsed_runs(args, experiment)
+    stored = parsed_runs(args, experiment, tuple(key for _, key, _ in ITERATION_SERIES))
     found = sources(stored)
     if not found:
         raise SystemExit(f"error: no finished pucks job that planned in {experiment!r}")
