@@ -199,13 +199,14 @@ def project_states(
     tc: float = 0.0,
     batch_size: int = 256,
     index: np.ndarray | None = None,
-    certain_below: float = 0.5,
+    certain_below: float | None = None,
 ) -> Projection:
     """State Projection (Algorithm 3): the key of every state.
 
     :param index: project only ``states[index]`` (saves copying large image batches).
     :param certain_below: a block whose best action has a lower probability is clearly absent
-        (:attr:`Projection.certain`). A block's probability can reach 0.5 only where it is the
+        (:attr:`Projection.certain`); None: not computed (every key reported certain), which
+        saves a pass per block over every batch. A block's probability can reach 0.5 only where it is the
         most probable block, so the best confidence among the actions that predict it equals its
         highest probability over all actions wherever that matters (>= 0.5).
     """
@@ -222,6 +223,8 @@ def project_states(
         rows = np.broadcast_to(np.arange(begin, end)[:, None], blocks.shape)
         membership[rows[keep], blocks[keep]] = True
         confidence[begin:end] = conf.min(axis=1)
+        if certain_below is None:
+            continue
         for block in np.unique(blocks):  # one pass per predicted block (K is small)
             best = np.where(blocks == block, conf, 0.0).max(axis=1)
             certain[begin:end] &= (best >= tc) | (best < certain_below)
@@ -569,7 +572,8 @@ def online_partition_iteration(
             config.tc,
             config.projection_batch_size,
             rep,
-            config.certain_below,
+            # Certainty costs a pass per block: only what counts it or diagnoses it pays.
+            config.certain_below if config.ta_counts == "certain" or diagnose is not None else None,
         )
         next_conf = np.ones(n, dtype=np.float32)
         next_conf[live] = rep_conf[rep_of]

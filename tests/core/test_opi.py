@@ -469,6 +469,7 @@ def test_projection_certain_keys_on_hand_built_outputs():
         projection.membership, [[True, True, False], [True, False, False], [True, False, False], [True, False, False]]
     )
     np.testing.assert_allclose(projection.confidence, [0.7, 0.4, 0.3, 0.5])
+    assert project_states(clf, np.arange(4), num_blocks=3, tc=0.9).certain.all()  # not asked: not computed
     # A lower bound of 0.3 makes block 2 of state 2 in doubt; one of 0.75 makes block 1 of state 1 absent.
     np.testing.assert_array_equal(project_states(clf, np.arange(4), 3, 0.9, certain_below=0.3).certain[2], False)
     np.testing.assert_array_equal(project_states(clf, np.arange(4), 3, 0.9, certain_below=0.75).certain[:2], True)
