@@ -266,6 +266,15 @@ def test_transfer_config_rejects_bad_values(kwargs, match) -> None:
         TransferConfig(**kwargs)
 
 
+def test_options_plan_with_the_sources_discount() -> None:
+    """The options' value iteration uses ``TransferSource.gamma`` (the pipeline's ``plan.gamma``)."""
+    quotient = ORACLE.quotient
+    for gamma in (0.5, 0.99):
+        model = train("options", steps=5, source=dataclasses.replace(ORACLE, gamma=gamma)).model
+        for option in model.option_set:
+            np.testing.assert_allclose(option.policy.q_values, quotient.plan_to(option.target, gamma=gamma))
+
+
 def test_train_on_target_rejects_missing_or_mismatched_sources() -> None:
     with pytest.raises(ValueError, match="needs the source quotient"):
         train("options", steps=10)
@@ -275,6 +284,8 @@ def test_train_on_target_rejects_missing_or_mismatched_sources() -> None:
         train("options", dqn=dataclasses.replace(NO_UPDATES, n_envs=2), steps=10, source=ORACLE)
     with pytest.raises(ValueError, match="tc must be in"):
         train("options", steps=10, source=dataclasses.replace(ORACLE, tc=1.5))
+    with pytest.raises(ValueError, match="gamma must be in"):
+        train("options", steps=10, source=dataclasses.replace(ORACLE, gamma=1.0))
     with pytest.raises(ValueError, match="scores 3136 actions"):
         train_on_target(TransferConfig(steps=10), ORACLE, STACK3, None, NO_UPDATES, seed=0)  # 112x112
     with pytest.raises(ValueError, match="method must be one of"):

@@ -75,12 +75,15 @@ class TransferSource:
         target task's actions: same image size).
     :param tc: the source's confidence threshold T_c in [0, 1] for the options' state keys.
     :param dqn_path: the source task's DQN, an SB3 ``.zip`` (``share_weights``).
+    :param gamma: discount of the value iteration each option plans toward its target with
+        (``options``; the source's ``plan.gamma``).
     """
 
     quotient: QuotientMDP | None = None
     classifier: StateActionClassifier | None = None
     tc: float = 0.0
     dqn_path: str | Path | None = None
+    gamma: float = 0.99
 
     def check(self, method: str) -> None:
         """:raises ValueError: ``method`` needs something this source lacks, or T_c is out of range."""
@@ -89,6 +92,8 @@ class TransferSource:
                 raise ValueError("TransferSource: method 'options' needs the source quotient and classifier")
             if not 0.0 <= self.tc <= 1.0:
                 raise ValueError(f"TransferSource: tc must be in [0, 1], got {self.tc!r}")
+            if not 0.0 <= self.gamma < 1.0:
+                raise ValueError(f"TransferSource: gamma must be in [0, 1), got {self.gamma!r}")
         if method == "share_weights" and self.dqn_path is None:
             raise ValueError("TransferSource: method 'share_weights' needs the source dqn_path")
 
@@ -402,7 +407,12 @@ def _options(config: TransferConfig, source: TransferSource, vec_env: Any, seed:
     options_seed, values_seed = np.random.SeedSequence(seed).spawn(2)
     max_length = config.option_max_length if config.option_max_length is not None else _env_max_steps(vec_env)
     option_set = OptionSet.from_quotient(
-        source.quotient, source.classifier, tc=source.tc, rng=np.random.default_rng(options_seed), max_length=max_length
+        source.quotient,
+        source.classifier,
+        tc=source.tc,
+        rng=np.random.default_rng(options_seed),
+        max_length=max_length,
+        gamma=source.gamma,
     )
     values = OptionValues(
         len(option_set),

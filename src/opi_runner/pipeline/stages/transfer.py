@@ -43,6 +43,8 @@ def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str
     spec["tc"] = cfg.thresholds.tc
     if cfg.plan.quotient != "block":  # the options plan in the source's quotient
         spec["quotient"] = cfg.plan.quotient
+    if cfg.plan.gamma != 0.99:  # ... with its discount (0.99 before it was a setting here)
+        spec["plan_gamma"] = cfg.plan.gamma
     assert partitioned_key is not None  # options read its partition
     return stage_key("transfer", spec, {"collect": collected_key, "partition": partitioned_key})
 
@@ -85,7 +87,7 @@ def transfer_stage(
             )
         if collected is not None and (collected.path / "dqn.zip").exists():
             reads["dqn_path"] = collected.path / "dqn.zip"
-        source = TransferSource(tc=cfg.thresholds.tc, **reads)
+        source = TransferSource(tc=cfg.thresholds.tc, gamma=cfg.plan.gamma, **reads)
         dqn = dqn_config(cfg, cfg.transfer.steps)
         trained = train_on_target(
             cfg.transfer.settings(),
