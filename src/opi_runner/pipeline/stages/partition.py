@@ -108,6 +108,26 @@ def minimal_labels(cfg: RunConfig, env: gym.Env, store: Any, truth: Any) -> np.n
     return truth.blocks
 
 
+def state_keys(cfg: RunConfig, cache: StageCache, partitioned: StageResult, collected: StageResult):
+    """The key of every transition's state under the partition's final classifier, at T_c
+    (:func:`opi_runner.quotient.project_state_keys`): one pass of the classifier over the
+    dataset, cached, so that the plan stage and every options trial of a source share it."""
+    key = stage_key("state_keys", {"tc": cfg.thresholds.tc}, {"partition": partitioned.key})
+
+    def compute(out: Path) -> None:
+        from opi_runner.experience import TransitionStore
+        from opi_runner.quotient import project_state_keys
+
+        store = TransitionStore.load(collected.path / "dataset.npz")
+        batch = cfg.thresholds.projection_batch_size
+        keys, of_state = project_state_keys(load_partition(partitioned), store.observations, cfg.thresholds.tc, batch)
+        np.savez(out / "state_keys.npz", keys=keys, of_state=of_state)
+
+    path, _ = cache.get_or_compute(key, compute)
+    with np.load(path / "state_keys.npz") as saved:
+        return saved["keys"], saved["of_state"]
+
+
 def load_partition(result: StageResult):
     """The stage's :class:`opi_runner.opi.OPIResult`."""
     with open(result.path / "partition.pkl", "rb") as fh:

@@ -15,7 +15,7 @@ from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.registry import exact_model_for
 from opi_runner.pipeline.schema import RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, make_env
-from opi_runner.pipeline.stages.partition import load_partition
+from opi_runner.pipeline.stages.partition import load_partition, state_keys
 from opi_runner.spaces_util import obs_stack
 
 
@@ -43,21 +43,12 @@ def plan_stage(cfg: RunConfig, cache: StageCache, partitioned: StageResult, coll
     key = plan_key(cfg, partitioned.key)
 
     def compute(out: Path) -> None:
-        from opi_runner.experience import TransitionStore
-        from opi_runner.quotient import QuotientPolicy, evaluate, project_state_keys
+        from opi_runner.quotient import QuotientPolicy, evaluate
 
         result = load_partition(partitioned)
-        state_keys = None
-        if cfg.plan.quotient == "state_block":
-            store = TransitionStore.load(collected.path / "dataset.npz")
-            batch = cfg.thresholds.projection_batch_size
-            state_keys = project_state_keys(result, store.observations, cfg.thresholds.tc, batch)
+        keys = state_keys(cfg, cache, partitioned, collected) if cfg.plan.quotient == "state_block" else None
         policy = QuotientPolicy.from_partition(
-            result,
-            tc=cfg.thresholds.tc,
-            rng=np.random.default_rng(cfg.seed),
-            gamma=cfg.plan.gamma,
-            state_keys=state_keys,
+            result, tc=cfg.thresholds.tc, rng=np.random.default_rng(cfg.seed), gamma=cfg.plan.gamma, state_keys=keys
         )
         quotient = policy.quotient
         env = StartRecorder(make_env(cfg.env))

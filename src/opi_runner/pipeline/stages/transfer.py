@@ -10,7 +10,7 @@ from typing import Any
 from opi_runner.pipeline.cache import StageCache, stage_key
 from opi_runner.pipeline.schema import RunConfig
 from opi_runner.pipeline.stages.common import StageResult, config_dict, dqn_config, dqn_dict, env_dict
-from opi_runner.pipeline.stages.partition import load_partition
+from opi_runner.pipeline.stages.partition import load_partition, state_keys
 
 
 def transfer_key(cfg: RunConfig, collected_key: str | None, partitioned_key: str | None) -> str:
@@ -69,22 +69,16 @@ def transfer_stage(
     assert target is not None  # preflight checks it
 
     def compute(out: Path) -> None:
-        from opi_runner.experience import TransitionStore
-        from opi_runner.quotient import QuotientMDP, project_state_keys
+        from opi_runner.quotient import QuotientMDP
         from opi_runner.transfer import TransferSource, train_on_target
 
         reads: dict[str, Any] = {}
         if partitioned is not None:
             result = load_partition(partitioned)
-            state_keys = None
+            keys = None
             if cfg.plan.quotient == "state_block" and collected is not None:
-                store = TransitionStore.load(collected.path / "dataset.npz")
-                state_keys = project_state_keys(
-                    result, store.observations, cfg.thresholds.tc, cfg.thresholds.projection_batch_size
-                )
-            reads.update(
-                quotient=QuotientMDP.from_partition(result, state_keys=state_keys), classifier=result.classifier
-            )
+                keys = state_keys(cfg, cache, partitioned, collected)
+            reads.update(quotient=QuotientMDP.from_partition(result, state_keys=keys), classifier=result.classifier)
         if collected is not None and (collected.path / "dqn.zip").exists():
             reads["dqn_path"] = collected.path / "dqn.zip"
         source = TransferSource(tc=cfg.thresholds.tc, gamma=cfg.plan.gamma, **reads)
