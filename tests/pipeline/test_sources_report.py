@@ -44,16 +44,19 @@ def test_sources_table_summary_and_ceilings(tmp_path: Path) -> None:
     text = (tmp_path / "sources.md").read_text()
     # Summary: 2 seeds of stack3 with certain counting, 1 converged, mean 8.8, the seed-0 ceiling beside.
     assert (
-        "| stack3 | 0.5 | certain | 100 | 0.9 | 1000 | state_block | 2 | 1 of 2 | 8.8 (8.0-9.6) | 9.8 (1 seeds) |"
+        "| stack3 | 0.5 | certain | 100 | 0.9 | 1000 | state_block | 2 | 1 of 2 | 0 | 8.8 (8.0-9.6) | 9.8 (1 seeds) |"
         in text
     )
     assert (
-        "| stack3 | 0.5 | all | 100 | 0.9 | 1000 | state_block | 1 | 0 of 1 | 3.0 (3.0-3.0) | 9.8 (1 seeds) |" in text
+        "| stack3 | 0.5 | all | 100 | 0.9 | 1000 | state_block | 1 | 0 of 1 | 0 | 3.0 (3.0-3.0) | 9.8 (1 seeds) |"
+        in text
     )
     rows = (tmp_path / "sources.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # 3 OPI jobs + the lone ceiling; blocks world is not a pucks source
     assert rows[-1].startswith("stairs3,1.0,(minimal),,,1000,state_block,0") and rows[-1].endswith(",1.0")
     assert "blocks_world" not in text
+    assert sources.stalled(sources.Source("x", 0, (), False, {"partition/diag_counted_share": 0.01}, {}))
+    assert not sources.stalled(sources.Source("x", 0, (), False, {"partition/diag_counted_share": 0.9}, {}))
     # OPI's iterations, per OPI job (not per ceiling): blocks and the diagnosis as it went.
     assert text.count("#### stack3, seed 0") == 2 and "#### stairs3" not in text
     assert "| 1 | 4 |  |  | 0.41 |  |  |  |" in text

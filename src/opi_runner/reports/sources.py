@@ -156,13 +156,25 @@ def rows(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
     return header, table
 
 
+# A partition that stopped splitting while less than this share of its keys counted toward T_a
+# stalled (no split could pass T_a) rather than converged.
+STALLED_BELOW = 0.1
+
+
+def stalled(source: Source) -> bool:
+    """OPI stopped because almost no next state counted toward T_a."""
+    return source.metrics.get("partition/diag_counted_share", 1.0) < STALLED_BELOW
+
+
 def summary(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
-    """Per task and setting: seeds converged, mean planning reward (range), mean ceiling."""
+    """Per task and setting: seeds converged (stalled ones apart), mean planning reward (range),
+    mean ceiling."""
     header = [
         "task",
         *(name for _, name in SETTINGS),
         "seeds",
         "converged",
+        "stalled",
         "plan reward (mean, range)",
         "ceiling (mean)",
     ]
@@ -174,7 +186,8 @@ def summary(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
     table = []
     for (env, setting), members in sorted(groups.items()):
         rewards = [m.metrics["plan/mean_episode_reward"] for m in members]
-        converged = sum(m.metrics.get("partition/converged", 0.0) == 1.0 for m in members)
+        converged = sum(m.metrics.get("partition/converged", 0.0) == 1.0 and not stalled(m) for m in members)
+        stuck = sum(m.metrics.get("partition/converged", 0.0) == 1.0 and stalled(m) for m in members)
         tops = [ceilings[m.dataset].metrics["plan/mean_episode_reward"] for m in members if m.dataset in ceilings]
         table.append(
             [
@@ -182,6 +195,7 @@ def summary(found: Sequence[Source]) -> tuple[list[str], list[list[str]]]:
                 *setting,
                 str(len(members)),
                 f"{converged} of {len(members)}",
+                str(stuck),
                 f"{statistics.fmean(rewards):.1f} ({min(rewards):.1f}-{max(rewards):.1f})",
                 f"{statistics.fmean(tops):.1f} ({len(tops)} seeds)" if tops else "",
             ]
@@ -222,8 +236,9 @@ def write_outputs(found: Sequence[Source], out: Path, experiment: str) -> None:
     text = [
         f"# OPI's sources ({experiment})",
         "",
-        "Per task and setting: seeds whose OPI converged (below the 10-block cap), and the quotient's "
-        "planning reward out of 10; the ceiling is the same dataset's plan with the classifier fitted on "
+        "Per task and setting: seeds whose OPI converged (below the 10-block cap), seeds whose OPI "
+        f"stalled instead (it stopped with less than {STALLED_BELOW:.0%} of its keys counted toward T_a), "
+        "and the quotient's planning reward out of 10; the ceiling is the same dataset's plan with the classifier fitted on "
         "the minimal homomorphism's labels (`partition_from=minimal`).",
         "",
         md_table(sum_header, ["| " + " | ".join(r) + " |" for r in sum_table]),
