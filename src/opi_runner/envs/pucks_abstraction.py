@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from itertools import combinations
 
 import numpy as np
@@ -243,7 +244,7 @@ class PucksHomomorphism:
         """The block of an action that pays ``reward`` and leads to a state of ``next_type``."""
         return self._block_index[(float(reward), self.state_class[next_type])]
 
-    @property
+    @cached_property
     def _block_index(self) -> dict[tuple[float, int], int]:
         return {pair: b for b, pair in enumerate(self.blocks)}
 
