@@ -182,7 +182,11 @@ class QuotientMDP:
         return self._solve(self.block_rewards, absorbing, gamma, tol, max_iterations)
 
     def _pair_transitions(self) -> np.ndarray:
-        """``(m, K, m)`` ``P(k' | k, b)``: each pair's own counts, else its block's (all states)."""
+        """``(m, K, m)`` ``P(k' | k, b)``: each pair's own counts, else its block's (all states).
+        Estimated once per quotient: every option of a source plans over the same estimate."""
+        cached = self.__dict__.get("_pair_estimate")
+        if cached is not None:
+            return cached
         if self.pair_counts is None:
             raise ValueError(
                 "planning per state and block needs pair_counts (QuotientMDP.from_partition(..., state_keys=...))"
@@ -190,7 +194,8 @@ class QuotientMDP:
         totals = self.pair_counts.sum(axis=2, keepdims=True)
         per_block = self.pair_counts.sum(axis=0)
         fallback = per_block / np.maximum(per_block.sum(axis=1, keepdims=True), 1.0)
-        return np.where(totals > 0, self.pair_counts / np.maximum(totals, 1.0), fallback[None, :, :])
+        self._pair_estimate = np.where(totals > 0, self.pair_counts / np.maximum(totals, 1.0), fallback[None, :, :])
+        return self._pair_estimate
 
     def _solve_pairs(
         self,
